@@ -1,0 +1,1 @@
+"""Running things: the command-line interface, launcher, fault schedules, experiments, benchmarks."""

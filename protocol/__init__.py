@@ -1,0 +1,1 @@
+"""The wire: key expressions, messages, codec and validation, Zenoh configuration, the asyncio bridge."""

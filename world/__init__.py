@@ -1,0 +1,1 @@
+"""The world: scenarios, integration, collisions, metrics, recording, the reference simulator, the world node."""
