@@ -1,0 +1,276 @@
+"""The distributed swarm's commands: ``agent`` (one robot), ``world``, ``router`` and ``launch`` (all of them
+on loopback, supervised)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
+
+CLOCKS = ("lockstep", "realtime")
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    from nsb_swarm.protocol.config import add_zenoh_arguments
+
+    parser.add_argument(
+        "--run",
+        required=True,
+        metavar="RUN_ID",
+        help="the run id: a key chunk shared by the world and its robots, so that runs never hear each other",
+    )
+    parser.add_argument("--prefix", default="nsb", help="first chunk of every key (default: nsb)")
+    parser.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="lockstep",
+        help="lockstep: one barrier per tick, reproduces the reference simulator exactly; "
+        "realtime: fixed-rate world, robots compute on the latest data (default: lockstep)",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every membership change")
+    add_zenoh_arguments(parser)
+
+
+def add_parsers(subparsers: Any) -> None:
+    """Add ``agent``, ``world``, ``router`` and ``launch`` to the ``nsb-swarm`` command."""
+    agent = subparsers.add_parser(
+        "agent",
+        help="run one robot process",
+        description="One robot: fetches the scenario from the world, publishes its pose, listens to its "
+        "neighbours and sends its NSB velocity every tick. Exits when the world stops the swarm, on "
+        "SIGTERM/SIGINT, or when the world has been gone for --world-timeout seconds.",
+    )
+    agent.add_argument("--id", type=int, required=True, metavar="I", help="robot id, 0 <= I < N")
+    agent.add_argument(
+        "--pose-deadline",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="lockstep: longest wait for the neighbours' poses of a tick, s (default 2)",
+    )
+    agent.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="longest wait for the world's scenario, s (default 30)",
+    )
+    agent.add_argument(
+        "--world-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up this long after the world has gone, s (default 30)",
+    )
+    _add_run_arguments(agent)
+    agent.set_defaults(func=run_agent_command)
+
+    world = subparsers.add_parser(
+        "world",
+        help="run the world process",
+        description="The world: serves the scenario, waits for the robots, runs the ticks, integrates, "
+        "records and writes the run directory (same layout as simulate, plus world.json).",
+    )
+    add_scenario_arguments(world)
+    world.add_argument("--out", metavar="DIR", help="run directory to write at the end")
+    _add_world_timing(world)
+    world.add_argument("--progress", action="store_true", help="show tick, live robots, robots arrived")
+    _add_run_arguments(world)
+    world.set_defaults(func=run_world_command)
+
+    router = subparsers.add_parser(
+        "router",
+        help="run a Zenoh router session",
+        description="A Zenoh session in router mode (for client topologies and "
+        "for joining hosts); serves until SIGTERM or SIGINT.",
+    )
+    from nsb_swarm.protocol.config import add_zenoh_arguments
+
+    add_zenoh_arguments(router)
+    router.set_defaults(func=run_router_command, mode="router")
+
+    launch = subparsers.add_parser(
+        "launch",
+        help="launch a whole swarm on loopback",
+        description="Start one world and N robot processes (and a router with --topology router) on "
+        "127.0.0.1 with free ports, show progress, supervise them (a child that dies is reported; Ctrl-C "
+        "stops everything cleanly) and write the run directory.",
+    )
+    add_scenario_arguments(launch)
+    launch.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
+    launch.add_argument(
+        "--topology",
+        choices=("peer", "router"),
+        default="peer",
+        help="peer: robots connect to the world and mesh by gossip; router: everyone is a "
+        "client of one router process (default: peer)",
+    )
+    launch.add_argument(
+        "--mode",
+        choices=CLOCKS,
+        default="lockstep",
+        help="lockstep or realtime (see `world --help`, --clock; default: lockstep)",
+    )
+    _add_world_timing(launch)
+    launch.add_argument(
+        "--lease",
+        type=float,
+        default=1.5,
+        metavar="S",
+        help="Zenoh transport lease of every process: a hung process is noticed after it, s",
+    )
+    launch.add_argument("--quiet", action="store_true", help="no progress line")
+    launch.set_defaults(func=run_launch_command)
+
+
+def _add_world_timing(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--join-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="longest wait for every robot to join, s (default 30)",
+    )
+    parser.add_argument(
+        "--deadline",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="lockstep: longest wait for the commands of one tick, s (default 2)",
+    )
+    parser.add_argument(
+        "--realtime-factor",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="realtime: simulated seconds per wall-clock second (default 1)",
+    )
+
+
+def _keys(args: argparse.Namespace):
+    from nsb_swarm.protocol.keys import Keys
+
+    return Keys(args.run, args.prefix)
+
+
+def _logging(args: argparse.Namespace) -> None:
+    import logging
+
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+
+
+def run_agent_command(args: argparse.Namespace) -> int:
+    """The ``agent`` command."""
+    from nsb_swarm.agent.node import AgentOptions
+    from nsb_swarm.deploy.processes import run_agent
+    from nsb_swarm.protocol.config import zenoh_config_from_args
+
+    _logging(args)
+    options = AgentOptions(
+        robot_id=args.id,
+        mode=args.clock,
+        pose_deadline_s=args.pose_deadline,
+        startup_timeout_s=args.startup_timeout,
+        world_timeout_s=args.world_timeout,
+    )
+    return run_agent(zenoh_config_from_args(args), _keys(args), options)
+
+
+def run_world_command(args: argparse.Namespace) -> int:
+    """The ``world`` command."""
+    from nsb_swarm.deploy.processes import run_world
+    from nsb_swarm.protocol.config import zenoh_config_from_args
+    from nsb_swarm.world.node import WorldOptions
+    from nsb_swarm.world.scenario import ScenarioError
+
+    _logging(args)
+    try:
+        scenario = scenario_from_args(args)
+    except ScenarioError as error:
+        print(f"nsb-swarm world: {error}", file=sys.stderr)
+        return 2
+    options = WorldOptions(
+        mode=args.clock,
+        join_timeout_s=args.join_timeout,
+        command_deadline_s=args.deadline,
+        realtime_factor=args.realtime_factor,
+        progress=args.progress,
+    )
+    out = Path(args.out) if args.out else None
+    return run_world(zenoh_config_from_args(args), _keys(args), scenario, options, out)
+
+
+def run_router_command(args: argparse.Namespace) -> int:
+    """The ``router`` command."""
+    from nsb_swarm.deploy.processes import run_router
+    from nsb_swarm.protocol.config import zenoh_config_from_args
+
+    return run_router(zenoh_config_from_args(args))
+
+
+def run_launch_command(args: argparse.Namespace) -> int:
+    """The ``launch`` command: returns the world's exit code (non-zero if the run did not complete)."""
+    from nsb_swarm.deploy.launch import Swarm
+    from nsb_swarm.world.scenario import ScenarioError
+
+    try:
+        scenario = scenario_from_args(args)
+    except ScenarioError as error:
+        print(f"nsb-swarm launch: {error}", file=sys.stderr)
+        return 2
+    world_args = [
+        "--out",
+        args.out,
+        "--clock",
+        args.mode,
+        "--join-timeout",
+        str(args.join_timeout),
+        "--deadline",
+        str(args.deadline),
+        "--realtime-factor",
+        str(args.realtime_factor),
+    ]
+    if not args.quiet:
+        world_args.append("--progress")
+    started = time.monotonic()
+    with Swarm(topology=args.topology, extra=["--lease", str(args.lease)]) as swarm:
+        if args.topology == "router":
+            swarm.start_router()
+        world = swarm.start_world(scenario_argv(args), world_args)
+        for i in range(scenario.n_robots):
+            swarm.start_agent(i, ["--clock", args.mode])
+        if not args.quiet:
+            print(
+                f"launcher: run {swarm.run_id}: world and {scenario.n_robots} robots started in "
+                f"{time.monotonic() - started:.2f} s ({args.topology} topology, {args.mode})",
+                file=sys.stderr,
+            )
+        code = _supervise(swarm, world)
+    if code == 0 and not args.quiet:
+        print(f"launcher: run written to {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)
+    return code
+
+
+def _supervise(swarm, world) -> int:
+    """Watch the children until the world ends; Ctrl-C lets the world write what it has, then stops all."""
+    try:
+        while world.process.is_alive():
+            swarm.report_deaths()
+            world.process.join(0.2)
+    except KeyboardInterrupt:
+        print("\nlauncher: interrupted, stopping the swarm", file=sys.stderr)
+        world.process.join(30.0)
+    swarm.report_deaths()
+    robots = [c for c in swarm.children.values() if c.name.startswith("robot")]
+    deadline = time.monotonic() + 10.0
+    for child in robots:
+        child.process.join(max(0.0, deadline - time.monotonic()))
+    swarm.report_deaths()
+    return world.process.exitcode if world.process.exitcode is not None else 1

@@ -1,0 +1,199 @@
+"""The launcher: one world, N robot processes (and a router when asked) on loopback, supervised.
+
+Children are forked from the launcher after the heavy imports (numpy, zenoh, the controller) are loaded
+once, so a 41-robot swarm starts in a fraction of the time that spawning interpreters would take. The
+launcher itself never opens a Zenoh session: forking a process that runs Zenoh's threads is unsafe, and
+it keeps the launcher able to fork again (restarts) at any time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import signal
+import socket
+import sys
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+TOPOLOGIES = ("peer", "router")
+_FORK = multiprocessing.get_context("fork")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that was free a moment ago (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def new_run_id() -> str:
+    """A fresh run id: a valid key chunk, unique enough that parallel runs never hear each other."""
+    return uuid.uuid4().hex[:12]
+
+
+def wait_for_port(port: int, timeout_s: float, host: str = "127.0.0.1") -> bool:
+    """Whether something accepts TCP connections on ``host:port`` within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _child(argv: list[str]) -> None:
+    """Body of a forked child: the CLI with ``argv``, exiting with its code."""
+    from nsb_swarm.deploy.cli import main
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    code = 1
+    try:
+        code = main(argv)
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    argv: list[str]
+    process: multiprocessing.Process = field(repr=False)
+    reported: bool = False
+
+    @property
+    def pid(self) -> int:
+        """The child's process id."""
+        return self.process.pid
+
+
+def preload() -> None:
+    """Import what every child needs, once, before forking."""
+    import numpy  # noqa: F401
+    import zenoh  # noqa: F401
+
+    import nsb_swarm.agent.node  # noqa: F401
+    import nsb_swarm.deploy.cli  # noqa: F401
+    import nsb_swarm.world.node  # noqa: F401
+    import nsb_swarm.world.rundir  # noqa: F401
+
+
+class Swarm:
+    """The processes of one launched run: start them, watch them, stop them; a context manager that
+    never leaves a process behind."""
+
+    def __init__(self, run_id: str | None = None, topology: str = "peer", extra: Sequence[str] = ()) -> None:
+        """Plan a swarm on loopback.
+
+        Args:
+            run_id: key chunk of the run (default: a fresh one).
+            topology: ``"peer"`` (robots connect to the world and mesh by gossip) or ``"router"``
+                (everyone is a client of one router process).
+            extra: further flags given to every world and agent process (e.g. ``--lease 1``).
+        """
+        if topology not in TOPOLOGIES:
+            raise ValueError(f"topology must be one of {TOPOLOGIES}, got {topology!r}")
+        self.run_id = run_id or new_run_id()
+        self.topology = topology
+        self.extra = list(extra)
+        self.port = free_port()
+        self.children: dict[str, Child] = {}
+        preload()
+
+    def endpoint(self) -> str:
+        """The endpoint the world (peer topology) or the router listens on."""
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def _net_flags(self, listener: bool) -> list[str]:
+        if self.topology == "router":
+            return ["--mode", "client", "--connect", self.endpoint()]
+        if listener:
+            return ["--listen", self.endpoint()]
+        return ["--connect", self.endpoint()]
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        """Fork a child running ``nsb-swarm <argv>``."""
+        process = _FORK.Process(target=_child, args=(argv,), name=name, daemon=False)
+        process.start()
+        child = Child(name, argv, process)
+        self.children[name] = child
+        return child
+
+    def start_router(self) -> Child:
+        """The router process (router topology only); returns once it listens."""
+        child = self.start("router", ["router", "--listen", self.endpoint()])
+        self._await_listener(child)
+        return child
+
+    def start_world(self, scenario_args: list[str], world_args: Sequence[str] = ()) -> Child:
+        """The world process; in the peer topology, returns once it listens."""
+        argv = [
+            "world",
+            *scenario_args,
+            "--run",
+            self.run_id,
+            *world_args,
+            *self._net_flags(True),
+            *self.extra,
+        ]
+        child = self.start("world", argv)
+        if self.topology == "peer":
+            self._await_listener(child)
+        return child
+
+    def start_agent(self, robot_id: int, agent_args: Sequence[str] = ()) -> Child:
+        """Robot ``robot_id``'s process."""
+        argv = ["agent", "--id", str(robot_id), "--run", self.run_id, *agent_args, *self._net_flags(False)]
+        return self.start(f"robot {robot_id}", [*argv, *self.extra])
+
+    def _await_listener(self, child: Child, timeout_s: float = 15.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if wait_for_port(self.port, 0.2):
+                return
+            if not child.process.is_alive():
+                raise RuntimeError(f"{child.name} exited with code {child.process.exitcode} before listening")
+        raise RuntimeError(f"{child.name} did not listen on {self.endpoint()} within {timeout_s} s")
+
+    def report_deaths(self, out=sys.stderr) -> list[Child]:
+        """Children that ended since the last call (each reported once, with its exit code or signal)."""
+        ended = []
+        for child in self.children.values():
+            code = child.process.exitcode
+            if code is None or child.reported:
+                continue
+            child.reported = True
+            ended.append(child)
+            if code != 0:
+                how = f"signal {signal.Signals(-code).name}" if code < 0 else f"code {code}"
+                print(f"\nlauncher: {child.name} (pid {child.pid}) exited with {how}", file=out, flush=True)
+        return ended
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """SIGTERM every child still running, wait ``grace_s``, SIGKILL the rest, reap them all."""
+        running = [c for c in self.children.values() if c.process.is_alive()]
+        for child in running:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.pid, signal.SIGCONT)  # a paused child cannot act on SIGTERM
+                os.kill(child.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for child in running:
+            child.process.join(max(0.0, deadline - time.monotonic()))
+        for child in self.children.values():
+            if child.process.is_alive():
+                child.process.kill()
+            child.process.join()
+
+    def __enter__(self) -> Swarm:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

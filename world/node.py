@@ -1,0 +1,370 @@
+"""The world node: the scenario's clock, the true robot states and the integration, over the network.
+
+The world serves the scenario on its queryable, waits for the robots' liveliness tokens, and then for every
+tick k announces the tick (with the mask of live robots), sends each live robot its sensed state, gathers
+the robots' commands, integrates p_{k+1} = p_k + dt u_k and records the step with the same ``RunBuilder``
+as the reference simulator.
+
+Lockstep: tick k is integrated once every live robot's command has come, or at the deadline; a robot whose
+command misses it holds still for the step and the miss is counted. Realtime: the world integrates at a
+fixed wall-clock rate with the latest command of each robot (zero-order hold) and records the command's age.
+
+Membership is liveliness: a robot whose token goes is no longer live; its body stays where it stopped and
+is reported to the others as an obstacle. A robot whose token comes back is live again from the next tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nsb_swarm.protocol.bridge import Inbox
+from nsb_swarm.protocol.keys import Keys
+from nsb_swarm.protocol.messages import Command, Control, SensedState, Tick, encode, encode_scenario
+from nsb_swarm.protocol.stats import StreamStats
+from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
+from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
+from nsb_swarm.world.scenario import Scenario
+
+_LOG = logging.getLogger("nsb_swarm.world")
+
+MODES = ("lockstep", "realtime")
+
+
+class JoinTimeoutError(TimeoutError):
+    """Not every expected robot joined in time; ``missing`` lists their ids."""
+
+    def __init__(self, missing: list[int], timeout_s: float) -> None:
+        self.missing = missing
+        super().__init__(
+            f"{len(missing)} robot(s) did not join within {timeout_s} s: ids {', '.join(map(str, missing))}"
+        )
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    """How the world runs the scenario on the network.
+
+    Attributes:
+        mode: ``"lockstep"`` or ``"realtime"``.
+        join_timeout_s: the longest wait for every robot's liveliness token before the first tick, s.
+        command_deadline_s: lockstep: the longest wait for the commands of one tick, s.
+        first_tick_deadline_s: lockstep: the same for tick 0, while the links between robots still form, s.
+        realtime_factor: realtime: simulated seconds per wall-clock second.
+        stop_timeout_s: at the end, the longest wait for the robots to withdraw their tokens, s.
+        progress: print a progress line (tick, live robots, robots arrived) on stderr.
+    """
+
+    mode: str = "lockstep"
+    join_timeout_s: float = 30.0
+    command_deadline_s: float = 2.0
+    first_tick_deadline_s: float = 20.0
+    realtime_factor: float = 1.0
+    stop_timeout_s: float = 5.0
+    progress: bool = False
+
+
+@dataclass
+class Membership:
+    """Who is in the swarm, as the world's liveliness view says, and what changed when."""
+
+    n_robots: int
+    live: np.ndarray = field(init=False)
+    events: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.live = np.zeros(self.n_robots, dtype=bool)
+
+    def apply(self, robot: int, alive: bool, tick: int) -> bool:
+        """Record a token appearing or going; returns whether the robot's status changed."""
+        if self.live[robot] == alive:
+            return False
+        self.live[robot] = alive
+        self.events.append(
+            {"robot": robot, "event": "joined" if alive else "left", "tick": tick, "wall": time.time()}
+        )
+        return True
+
+
+@dataclass
+class WorldResult:
+    """What a world run produced: the run, membership changes and per-stream counters."""
+
+    run: Run
+    membership: list[dict]
+    stats: dict[str, dict[str, int]]
+    wall_s: float
+    ticks_per_s: float
+    join_s: float
+    stop_reason: str
+
+
+class WorldNode:
+    """The world on the network; ``await run()`` plays the scenario and returns the recorded run."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        keys: Keys,
+        scenario: Scenario,
+        options: WorldOptions,
+        recorder=None,
+    ) -> None:
+        """Bind the world to a transport (owned and closed by the caller), the run's keys and a scenario.
+
+        Args:
+            recorder: optional object with ``write_tick(...)`` and ``log(...)`` (world.recording).
+        """
+        if options.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {options.mode!r}")
+        self.transport = transport
+        self.keys = keys
+        self.scenario = scenario
+        self.options = options
+        self.recorder = recorder
+        self.n = scenario.n_robots
+        self.members = Membership(self.n)
+        self.stats = {name: StreamStats(name) for name in ("tick", "state", "command", "control")}
+        self.events: Inbox[Sample | LivelinessEvent] = Inbox()
+        self.commands: dict[int, Command] = {}
+        self.builder = RunBuilder(scenario)
+        self.tick = 0
+        self.misses = 0
+        self.bodies: dict[int, np.ndarray] = {}
+        self.stop_reason = ""
+
+    def request_stop(self, reason: str) -> None:
+        """End the run after the current tick (from a signal handler, say); the run so far is kept."""
+        self.stop_reason = self.stop_reason or reason
+        self.events.push(None)  # wakes a wait for commands
+
+    async def run(self) -> WorldResult:
+        """Serve the scenario, wait for the swarm, play every tick, stop the swarm; return the run."""
+        payload = encode_scenario(self.scenario.to_dict())
+        self.transport.serve(self.keys.scenario, lambda: payload)
+        self.transport.subscribe_callback(self.keys.commands, self.events.push)
+        self.transport.liveliness_callback(self.keys.robots_alive, self.events.push)
+        self.transport.declare_token(self.keys.world_alive)
+        start = time.monotonic()
+        await self._join()
+        joined = time.monotonic()
+        try:
+            if self.options.mode == "lockstep":
+                await self._lockstep()
+            else:
+                await self._realtime()
+        finally:
+            self._progress(final=True)
+            await self._stop_swarm("the run is over")
+        wall = time.monotonic() - joined
+        return WorldResult(
+            run=self.builder.build(),
+            membership=self.members.events,
+            stats={name: s.as_dict() for name, s in self.stats.items()},
+            wall_s=wall,
+            ticks_per_s=self.tick / wall if wall > 0 else float("nan"),
+            join_s=joined - start,
+            stop_reason=self.stop_reason or "horizon reached",
+        )
+
+    # --- membership and commands -----------------------------------------------------------------------
+
+    def _handle(self, item: Sample | LivelinessEvent | None) -> None:
+        if item is None:
+            return
+        if isinstance(item, LivelinessEvent):
+            self._membership(item)
+            return
+        command = self.stats["command"].decode_or_count(item.payload, Command, self.n, key=item.key)
+        if command is None:
+            return
+        if command.robot_id != _robot_of(self.keys, item.key) or not self._fresh(command):
+            self.stats["command"].dropped += 1
+            return
+        self.commands[command.robot_id] = command
+
+    def _fresh(self, command: Command) -> bool:
+        """A command for a tick not yet integrated, newer than what we hold for that robot."""
+        held = self.commands.get(command.robot_id)
+        return command.tick <= self.tick and (held is None or command.tick > held.tick)
+
+    def _membership(self, event: LivelinessEvent) -> None:
+        robot = _robot_of(self.keys, event.key)
+        if not 0 <= robot < self.n or not self.members.apply(robot, event.alive, self.tick):
+            return
+        if event.alive:
+            self.bodies.pop(robot, None)
+        else:
+            self.bodies[robot] = np.array(self.builder.positions[robot])
+            self.commands.pop(robot, None)
+        self._log(f"robot {robot} {'joined' if event.alive else 'left'} at tick {self.tick}")
+
+    async def _pump(self, timeout: float) -> None:
+        if await self.events.wait(max(timeout, 0.0)):
+            for item in self.events.drain():
+                self._handle(item)
+
+    async def _join(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.options.join_timeout_s
+        while not self.members.live.all() and not self.stop_reason:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                missing = np.flatnonzero(~self.members.live).tolist()
+                await self._stop_swarm("not every robot joined")
+                raise JoinTimeoutError(missing, self.options.join_timeout_s)
+            await self._pump(remaining)
+
+    # --- the tick --------------------------------------------------------------------------------------
+
+    def _obstacles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle centres and safety distances now: the scenario's plus departed robots' bodies."""
+        centres, d_o = self.scenario.obstacle_centres, self.scenario.d_o
+        if not self.bodies:
+            return centres, d_o
+        bodies = np.array([self.bodies[j] for j in sorted(self.bodies)])
+        body_d_o = np.full(len(bodies), self.scenario.contact_distance / 2 + self.scenario.safety_margin)
+        return np.concatenate([centres, bodies]), np.concatenate([d_o, body_d_o])
+
+    def _announce(self) -> None:
+        """Tick k with its live mask, then each live robot's sensed state."""
+        t = self.tick * self.scenario.dt
+        live = self.members.live.copy()
+        self._put(self.keys.tick, Tick(tick=self.tick, t=t, live=live, stamp=time.time()), "tick")
+        positions = self.builder.positions
+        centres, d_o = self._obstacles()
+        sensed = _sensed(positions, centres, d_o - self.scenario.safety_margin, self.scenario.sensing_range)
+        for i in np.flatnonzero(live):
+            state = SensedState(
+                tick=self.tick,
+                t=t,
+                robot_id=int(i),
+                position=positions[i],
+                obstacles=centres[sensed[i]],
+                d_o=d_o[sensed[i]],
+                goal=self.scenario.goal,
+            )
+            self._put(self.keys.state(int(i)), state, "state")
+
+    def _put(self, key: str, message, stream: str) -> None:
+        self.transport.put(key, encode(message), stream)
+        self.stats[stream].sent += 1
+
+    def _waiting_for(self) -> np.ndarray:
+        """Live robots whose command for the current tick has not come."""
+        have = np.zeros(self.n, dtype=bool)
+        for i, command in self.commands.items():
+            have[i] = command.tick == self.tick
+        return self.members.live & ~have
+
+    def _integrate(self, zero_order_hold: bool) -> None:
+        """Apply the commands held for this tick (or the latest ones: zero-order hold) and record."""
+        n, t = self.n, len(self.scenario.params.stack)
+        u = np.zeros((n, 2))
+        active = np.zeros((n, t), dtype=bool)
+        monitor = {name: np.full(n, np.nan) for name in MONITOR_FIELDS}
+        for name in ("singular", "stalled", "saturated"):
+            monitor[name] = np.zeros(n, dtype=bool)
+        age = np.full(n, np.nan)
+        heard = np.zeros(n, dtype=np.int64)
+        applied = np.zeros(n, dtype=bool)
+        for i, c in self.commands.items():
+            if not self.members.live[i] or (c.tick != self.tick and not zero_order_hold):
+                continue
+            applied[i] = True
+            u[i], active[i], heard[i] = c.velocity, c.active, c.neighbours_heard
+            age[i] = c.max_age if not zero_order_hold else self.tick - c.tick
+            for name in ("V", "independence", "singular", "stalled"):
+                monitor[name][i] = getattr(c, name)
+        live = self.members.live.copy()
+        self.misses += int((live & ~applied).sum())
+        extras = {"live": live, "deadline_miss": live & ~applied, "data_age": age, "neighbours_heard": heard}
+        positions_before = self.builder.positions
+        self.builder.add_step(u, active, monitor, extras)
+        if self.recorder is not None:
+            self.recorder.write_tick(
+                self.tick, self.tick * self.scenario.dt, positions_before, u, active, monitor, live=live
+            )
+        self.tick += 1
+
+    async def _lockstep(self) -> None:
+        loop = asyncio.get_running_loop()
+        while self.tick < self.scenario.steps and not self.stop_reason:
+            self._announce()
+            budget = self.options.first_tick_deadline_s if self.tick == 0 else self.options.command_deadline_s
+            deadline = loop.time() + budget
+            while self._waiting_for().any() and loop.time() < deadline and not self.stop_reason:
+                await self._pump(deadline - loop.time())
+            self._integrate(zero_order_hold=False)
+            self._progress()
+
+    async def _realtime(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.scenario.dt / self.options.realtime_factor
+        next_tick = loop.time()
+        while self.tick < self.scenario.steps and not self.stop_reason:
+            self._announce()
+            next_tick += period
+            while loop.time() < next_tick:
+                await self._pump(next_tick - loop.time())
+            self._integrate(zero_order_hold=True)
+            self._progress()
+
+    # --- the end ---------------------------------------------------------------------------------------
+
+    async def _stop_swarm(self, reason: str) -> None:
+        """Tell every robot to stop and wait (bounded) until their tokens are gone."""
+        self._put(self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control")
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.options.stop_timeout_s
+        while self.members.live.any() and loop.time() < deadline:
+            await self._pump(min(0.5, deadline - loop.time()))
+            if self.members.live.any():  # a stop sent before a late robot subscribed: say it again
+                self._put(
+                    self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control"
+                )
+
+    def _log(self, text: str) -> None:
+        _LOG.info(text)
+        if self.recorder is not None:
+            self.recorder.log(self.tick * self.scenario.dt, text)
+
+    def _progress(self, final: bool = False) -> None:
+        if not self.options.progress:
+            return
+        now = time.monotonic()
+        if not final and now - getattr(self, "_last_progress", 0.0) < 0.5:
+            return
+        self._last_progress = now
+        positions = self.builder.positions
+        arrived = int(
+            (np.linalg.norm(positions - self.scenario.goal, axis=1) <= self.scenario.goal_radius).sum()
+        )
+        line = (
+            f"\rtick {self.tick}/{self.scenario.steps}  t={self.tick * self.scenario.dt:7.2f} s  "
+            f"live {int(self.members.live.sum())}/{self.n}  arrived {arrived}/{self.n}  "
+            f"deadline misses {self.misses}"
+        )
+        print(line, end="\n" if final else "", file=sys.stderr, flush=True)
+
+
+def _robot_of(keys: Keys, key: str) -> int:
+    try:
+        return keys.robot_id(key)
+    except ValueError:
+        return -1
+
+
+def _sensed(
+    positions: np.ndarray, centres: np.ndarray, radii: np.ndarray, sensing_range: float
+) -> np.ndarray:
+    """(N, K) True where an obstacle's surface is within ``sensing_range`` of the robot."""
+    if len(centres) == 0 or np.isinf(sensing_range):
+        return np.ones((len(positions), len(centres)), dtype=bool)
+    gaps = np.linalg.norm(positions[:, None, :] - centres[None], axis=-1) - radii
+    return gaps <= sensing_range
