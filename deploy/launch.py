@@ -18,7 +18,6 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 TOPOLOGIES = ("peer", "router")
 _FORK = multiprocessing.get_context("fork")
