@@ -1,0 +1,64 @@
+"""The live view: the running swarm served to the Foxglove app over the SDK's WebSocket server.
+
+The same messages as a recording (see :mod:`nsb_swarm.world.recording`), on the same topics, so the
+layout ``deploy/layouts/nsb-swarm.json`` serves both. Open ``ws://127.0.0.1:<port>`` as a Foxglove
+WebSocket data source (the SDK speaks the ``foxglove.sdk.v1`` subprotocol).
+
+The tick loop pays little: a message is built only while a client subscribes to its topic, and at most
+``max_rate_hz`` ticks per second of wall time are published (the trails still get every tick).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import foxglove
+
+from nsb_swarm.world.recording import SwarmPublisher
+
+LIVE_HOST = "127.0.0.1"
+"""Loopback only: the view is for the machine running the swarm."""
+DEFAULT_PORT = 8765
+DEFAULT_MAX_RATE_HZ = 30.0
+
+
+class LiveView(SwarmPublisher):
+    """Serves ticks and logs live; ``write_tick`` and ``log`` as in :class:`SwarmPublisher`.
+
+    Args:
+        scenario: the scenario (see :class:`~nsb_swarm.world.recording.RunRecorder`).
+        task_names: names of the columns of ``active``, in order.
+        port: TCP port on 127.0.0.1; 0 picks a free one (see :attr:`port`).
+        max_rate_hz: most ticks published per second of wall time.
+    """
+
+    def __init__(
+        self,
+        scenario: Mapping[str, Any],
+        task_names: tuple[str, ...],
+        port: int = DEFAULT_PORT,
+        max_rate_hz: float = DEFAULT_MAX_RATE_HZ,
+    ) -> None:
+        context = foxglove.Context()
+        self._server = foxglove.start_server(name="nsb-swarm", host=LIVE_HOST, port=port, context=context)
+        super().__init__(context, scenario, task_names, min_period_s=1.0 / max_rate_hz)
+        self._closed = False
+
+    @property
+    def port(self) -> int:
+        """The TCP port the server listens on."""
+        return self._server.port
+
+    @property
+    def url(self) -> str:
+        """The WebSocket address to open in Foxglove."""
+        return f"ws://{LIVE_HOST}:{self.port}"
+
+    def close(self) -> None:
+        """Stop serving. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        super().close()
+        self._server.stop()
