@@ -22,7 +22,16 @@ import numpy as np
 from nsb_swarm.agent.controller import robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
 from nsb_swarm.protocol.keys import Keys
-from nsb_swarm.protocol.messages import Command, Control, Pose, SensedState, Tick, decode_scenario, encode
+from nsb_swarm.protocol.messages import (
+    Command,
+    Control,
+    Pose,
+    SensedState,
+    Telemetry,
+    Tick,
+    decode_scenario,
+    encode,
+)
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
 from nsb_swarm.world.scenario import Scenario
@@ -130,7 +139,19 @@ class RobotNode:
                 await self._realtime()
         except InboxClosedError:
             pass
+        finally:
+            self._report_counters()
         return self.stop_reason or "inbox closed"
+
+    def _report_counters(self) -> None:
+        """Publish this robot's per-stream counters (sent, received, invalid, dropped) as telemetry."""
+        fields = {
+            f"{name}.{counter}": float(value)
+            for name, stats in self.stats.items()
+            for counter, value in stats.as_dict().items()
+        }
+        telemetry = Telemetry(robot_id=self.i, fields=fields)
+        self.transport.put(self.keys.telemetry(self.i), encode(telemetry), "telemetry")
 
     async def _fetch_scenario(self) -> Scenario:
         loop = asyncio.get_running_loop()
@@ -175,8 +196,10 @@ class RobotNode:
         pose = self.stats["pose"].decode_or_count(item.payload, Pose, self.n, key=item.key)
         if pose is None:
             return
-        if pose.robot_id != self._key_robot(item.key) or pose.robot_id == self.i:
-            self.stats["pose"].dropped += 1  # a pose claiming another robot's key, or our own echo
+        if pose.robot_id == self.i:
+            return  # our own pose, heard through the swarm's wildcard subscription
+        if pose.robot_id != self._key_robot(item.key):
+            self.stats["pose"].dropped += 1  # a pose claiming another robot's key
             return
         if not self.table.update(pose):
             self.stats["pose"].dropped += 1

@@ -123,6 +123,7 @@ def add_parsers(subparsers: Any) -> None:
         metavar="S",
         help="Zenoh transport lease of every process: a hung process is noticed after it, s",
     )
+    launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     launch.set_defaults(func=run_launch_command)
 
@@ -240,12 +241,13 @@ def run_launch_command(args: argparse.Namespace) -> int:
     if not args.quiet:
         world_args.append("--progress")
     started = time.monotonic()
-    with Swarm(topology=args.topology, extra=["--lease", str(args.lease)]) as swarm:
+    with Swarm(run_id=args.run, topology=args.topology, extra=["--lease", str(args.lease)]) as swarm:
         if args.topology == "router":
             swarm.start_router()
         world = swarm.start_world(scenario_argv(args), world_args)
         for i in range(scenario.n_robots):
             swarm.start_agent(i, ["--clock", args.mode])
+        swarm.write_manifest(Path(args.out) / "launch.json")
         if not args.quiet:
             print(
                 f"launcher: run {swarm.run_id}: world and {scenario.n_robots} robots started in "

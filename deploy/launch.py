@@ -9,6 +9,7 @@ it keeps the launcher able to fork again (restarts) at any time.
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing
 import os
 import signal
@@ -18,6 +19,7 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 TOPOLOGIES = ("peer", "router")
 _FORK = multiprocessing.get_context("fork")
@@ -161,6 +163,20 @@ class Swarm:
             if not child.process.is_alive():
                 raise RuntimeError(f"{child.name} exited with code {child.process.exitcode} before listening")
         raise RuntimeError(f"{child.name} did not listen on {self.endpoint()} within {timeout_s} s")
+
+    def write_manifest(self, path: Path) -> None:
+        """``launch.json``: run id, endpoint, topology and every child's pid, for tools that inject faults
+        or watch the run from outside."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        manifest = {
+            "run_id": self.run_id,
+            "endpoint": self.endpoint(),
+            "topology": self.topology,
+            "pids": {name: child.pid for name, child in self.children.items()},
+        }
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(manifest, indent=2))
+        tmp.replace(path)
 
     def report_deaths(self, out=sys.stderr) -> list[Child]:
         """Children that ended since the last call (each reported once, with its exit code or signal)."""

@@ -87,6 +87,7 @@ def write_world_result(result, out_dir: Path) -> dict:
         "deadline_misses": int(result.run.extras["deadline_miss"].sum()) if result.run.steps else 0,
         "membership": result.membership,
         "streams": result.stats,
+        "robots": {str(i): counters for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))

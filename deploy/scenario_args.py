@@ -4,6 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 from nsb_swarm.world.scenario import CASES, DEFAULT_CASE, Scenario, load_case, load_scenario
 
@@ -21,10 +27,35 @@ def add_scenario_arguments(parser: argparse.ArgumentParser, required: bool = Tru
         "--seed", type=int, help="seed for the drawn robots, obstacles and goal (default: the file's)"
     )
     parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        type=_checked_setting,
+        help="override one scenario key with a TOML value, e.g. --set run.horizon=30 --set "
+        "controller.preset='\"safe\"' (repeatable; strings need TOML quotes)",
+    )
+    parser.add_argument(
         "--allow-unstable-dt",
         action="store_true",
         help="accept a step dt with |lambda| dt >= 2 for a gain of the stack (refused otherwise)",
     )
+
+
+def parse_setting(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with VALUE in TOML syntax (``30``, ``-0.5``, ``"safe"``, ``[1, 2]``) -> (key, value)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), tomllib.loads(f"value = {value}")["value"]
+    except tomllib.TOMLDecodeError as error:
+        raise argparse.ArgumentTypeError(f"{key}: {value!r} is not a TOML value ({error})") from None
+
+
+def _checked_setting(text: str) -> str:
+    parse_setting(text)
+    return text
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -33,9 +64,10 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     Raises:
         ScenarioError: the file is refused (the message names the file, key, line and reason).
     """
+    overrides = dict(parse_setting(text) for text in args.set) or None
     if args.case:
-        return load_case(args.case, seed=args.seed, allow_unstable_dt=args.allow_unstable_dt)
-    return load_scenario(args.scenario, seed=args.seed, allow_unstable_dt=args.allow_unstable_dt)
+        return load_case(args.case, args.seed, overrides, allow_unstable_dt=args.allow_unstable_dt)
+    return load_scenario(args.scenario, args.seed, overrides, allow_unstable_dt=args.allow_unstable_dt)
 
 
 def scenario_argv(args: argparse.Namespace) -> list[str]:
@@ -43,6 +75,8 @@ def scenario_argv(args: argparse.Namespace) -> list[str]:
     argv = ["--case", args.case] if args.case else [args.scenario]
     if args.seed is not None:
         argv += ["--seed", str(args.seed)]
+    for text in args.set:
+        argv += ["--set", text]
     if args.allow_unstable_dt:
         argv.append("--allow-unstable-dt")
     return argv

@@ -25,7 +25,15 @@ import numpy as np
 
 from nsb_swarm.protocol.bridge import Inbox
 from nsb_swarm.protocol.keys import Keys
-from nsb_swarm.protocol.messages import Command, Control, SensedState, Tick, encode, encode_scenario
+from nsb_swarm.protocol.messages import (
+    Command,
+    Control,
+    SensedState,
+    Telemetry,
+    Tick,
+    encode,
+    encode_scenario,
+)
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
 from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
@@ -98,6 +106,7 @@ class WorldResult:
     run: Run
     membership: list[dict]
     stats: dict[str, dict[str, int]]
+    robot_counters: dict[int, dict[str, float]]
     wall_s: float
     ticks_per_s: float
     join_s: float
@@ -129,7 +138,9 @@ class WorldNode:
         self.recorder = recorder
         self.n = scenario.n_robots
         self.members = Membership(self.n)
-        self.stats = {name: StreamStats(name) for name in ("tick", "state", "command", "control")}
+        streams = ("tick", "state", "command", "control", "telemetry")
+        self.stats = {name: StreamStats(name) for name in streams}
+        self.robot_counters: dict[int, dict[str, float]] = {}
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.commands: dict[int, Command] = {}
         self.builder = RunBuilder(scenario)
@@ -148,6 +159,7 @@ class WorldNode:
         payload = encode_scenario(self.scenario.to_dict())
         self.transport.serve(self.keys.scenario, lambda: payload)
         self.transport.subscribe_callback(self.keys.commands, self.events.push)
+        self.transport.subscribe_callback(self.keys.telemetry_all, self.events.push)
         self.transport.liveliness_callback(self.keys.robots_alive, self.events.push)
         self.transport.declare_token(self.keys.world_alive)
         start = time.monotonic()
@@ -166,6 +178,7 @@ class WorldNode:
             run=self.builder.build(),
             membership=self.members.events,
             stats={name: s.as_dict() for name, s in self.stats.items()},
+            robot_counters=self.robot_counters,
             wall_s=wall,
             ticks_per_s=self.tick / wall if wall > 0 else float("nan"),
             join_s=joined - start,
@@ -180,6 +193,9 @@ class WorldNode:
         if isinstance(item, LivelinessEvent):
             self._membership(item)
             return
+        if item.key.endswith("/telemetry"):
+            self._telemetry(item)
+            return
         command = self.stats["command"].decode_or_count(item.payload, Command, self.n, key=item.key)
         if command is None:
             return
@@ -187,6 +203,11 @@ class WorldNode:
             self.stats["command"].dropped += 1
             return
         self.commands[command.robot_id] = command
+
+    def _telemetry(self, item: Sample) -> None:
+        telemetry = self.stats["telemetry"].decode_or_count(item.payload, Telemetry, self.n, key=item.key)
+        if telemetry is not None and telemetry.robot_id == _robot_of(self.keys, item.key):
+            self.robot_counters[telemetry.robot_id] = dict(telemetry.fields)
 
     def _fresh(self, command: Command) -> bool:
         """A command for a tick not yet integrated, newer than what we hold for that robot."""
