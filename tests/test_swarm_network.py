@@ -1,0 +1,184 @@
+"""The distributed swarm over real Zenoh on loopback: the world and every robot are separate processes
+started by the real launcher. These tests check the numbers the pure core produces (the reference
+simulator) and the membership rules under real process faults."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from swarmutil import (
+    alive,
+    finish,
+    launch_argv,
+    launched,
+    reference_positions,
+    trajectory,
+    wait_for_manifest,
+    world_json,
+)
+
+from nsb_swarm.protocol.config import zenoh_config
+from nsb_swarm.protocol.keys import PROTOCOL_VERSION, Keys
+from nsb_swarm.protocol.messages import Command, Pose, encode
+
+pytestmark = pytest.mark.network
+
+SMALL = ["robots.count=9"]
+"""A 9-robot variant of case (a) for the fault tests: same layout rules and gains, fewer messages."""
+
+
+def _overrides(settings: list[str]) -> dict:
+    from nsb_swarm.deploy.scenario_args import parse_setting
+
+    return dict(parse_setting(s) for s in settings)
+
+
+@pytest.mark.timeout(420)
+def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
+    """Fig. 2(a), 21 robot processes and a world, peer topology, to the horizon: identical trajectory."""
+    with launched(launch_argv(tmp_path, "a")) as proc:
+        code, err = finish(proc, 400)
+    assert code == 0, err
+    got = trajectory(tmp_path)
+    assert got["positions"].shape == (2001, 21, 2)
+    assert np.array_equal(got["positions"], reference_positions("a", {}))
+    assert world_json(tmp_path)["deadline_misses"] == 0
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_case_a_equals_reference_bit_for_bit_router(tmp_path):
+    """The same through one router process (every session a client), over the first 40 s of the run."""
+    settings = ["run.horizon=40.0"]
+    with launched(launch_argv(tmp_path, "a", settings, ["--topology", "router"])) as proc:
+        code, err = finish(proc, 280)
+    assert code == 0, err
+    got = trajectory(tmp_path)["positions"]
+    assert got.shape == (401, 21, 2)
+    assert np.array_equal(got, reference_positions("a", _overrides(settings)))
+
+
+@pytest.mark.timeout(300)
+def test_sigkilled_robot_is_noticed_within_a_second_and_the_rest_converge(tmp_path):
+    victim = 4
+    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)  # joined and well into the run
+        killed_at = time.time()
+        os.kill(manifest["pids"][f"robot {victim}"], signal.SIGKILL)
+        code, err = finish(proc, 280)
+    assert code == 0, err
+    assert f"robot {victim}" in err and "SIGKILL" in err  # the launcher reports the death
+    left = [e for e in world_json(tmp_path)["membership"] if e["robot"] == victim and e["event"] == "left"]
+    assert left, "the world never noticed the crash"
+    assert left[0]["wall"] - killed_at < 1.0
+    got = trajectory(tmp_path)
+    live = got["extra_live"][-1]
+    assert not live[victim] and live.sum() == 8
+    final = got["positions"][-1]
+    distance = np.linalg.norm(final - got["goal"], axis=1)
+    assert (distance[live] <= float(got["goal_radius"])).all(), distance
+    # the body stays where it stopped
+    stopped = left[0]["tick"]
+    assert np.array_equal(
+        got["positions"][stopped + 1 :, victim],
+        np.repeat(final[None, victim], len(got["positions"]) - stopped - 1, 0),
+    )
+
+
+@pytest.mark.timeout(240)
+def test_sigstopped_robot_is_noticed_within_its_lease(tmp_path):
+    lease = 1.0
+    victim = 2
+    with launched(launch_argv(tmp_path, "a", [*SMALL, "run.horizon=60.0"], ["--lease", str(lease)])) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        pid = manifest["pids"][f"robot {victim}"]
+        time.sleep(3.0)
+        stopped_at = time.time()
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(lease * 3)
+        os.kill(pid, signal.SIGCONT)
+        code, err = finish(proc, 220)
+    assert code == 0, err
+    events = [e for e in world_json(tmp_path)["membership"] if e["robot"] == victim]
+    left = [e for e in events if e["event"] == "left"]
+    assert left, "the world never noticed the hung robot"
+    latency = left[0]["wall"] - stopped_at
+    assert lease * 0.5 < latency < lease + 1.0, latency
+    assert not alive(pid)
+
+
+def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
+    """Malformed, wrong-version and non-finite messages on the run's own keys."""
+    pose = msgpack.packb(
+        {
+            "v": PROTOCOL_VERSION,
+            "type": "pose",
+            "robot_id": 3,
+            "tick": 1,
+            "t": 0.1,
+            "position": [float("nan"), 1.0],
+            "stamp": 0.0,
+        }
+    )
+    wrong_version = bytearray(
+        encode(Pose(robot_id=3, tick=1, t=0.1, position=np.array([1.0, 2.0]), stamp=0.0))
+    )
+    old = msgpack.unpackb(bytes(wrong_version))
+    old["v"] = PROTOCOL_VERSION + 1
+    command = msgpack.unpackb(
+        encode(
+            Command(
+                robot_id=2,
+                tick=0,
+                velocity=np.zeros(2),
+                active=np.zeros(3, bool),
+                V=0.0,
+                independence=1.0,
+                singular=False,
+                stalled=False,
+                neighbours_heard=0,
+                max_age=0.0,
+                stamp=0.0,
+            )
+        )
+    )
+    command["velocity"] = [float("inf"), 0.0]
+    return [
+        (keys.pose(3), b"\x00\xffnot msgpack at all"),
+        (keys.pose(3), pose),
+        (keys.pose(3), msgpack.packb(old)),
+        (keys.command(2), msgpack.packb(command)),
+        (keys.command(2), b"\xc1"),
+        (keys.tick, msgpack.packb([1, 2, 3])),
+        (keys.state(1), msgpack.packb({"v": PROTOCOL_VERSION, "type": "sensed_state"})),
+    ]
+
+
+@pytest.mark.timeout(240)
+def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_path):
+    settings = [*SMALL, "run.horizon=30.0"]
+    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        keys = Keys(manifest["run_id"])
+        conf = zenoh_config(connect=[manifest["endpoint"]], multicast=False, lease_s=1.0)
+        with zenoh.open(conf) as session:
+            time.sleep(2.0)
+            for _ in range(20):
+                for key, payload in _garbage(keys):
+                    session.put(key, payload)
+                time.sleep(0.05)
+        code, err = finish(proc, 220)
+    assert code == 0, err
+    assert np.array_equal(trajectory(tmp_path)["positions"], reference_positions("a", _overrides(settings)))
+    world = world_json(tmp_path)
+    assert world["streams"]["command"]["invalid"] >= 20
+    robots = world["robots"]
+    assert all(robots[str(i)]["pose.invalid"] >= 20 for i in range(9))
+    assert all(robots[str(i)]["tick.invalid"] >= 20 for i in range(9))
+    assert robots["1"]["state.invalid"] >= 20
