@@ -1,0 +1,229 @@
+"""Wire value kinds and msgpack framing: how one field is checked, normalised and written.
+
+A message field is declared with one of the kinds below. Each kind ``coerce``s a value (from a local
+constructor or from a decoded msgpack map) into its canonical Python form or raises ``ProtocolError``,
+and turns the canonical form back into msgpack-ready data with ``to_wire``. Floats travel as msgpack
+float 64 (IEEE 754 binary64, big-endian), so they round-trip bit for bit; vectors travel as (nested)
+msgpack arrays of floats. The message layer (messages.py) builds on this; nothing here knows a message.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+
+_INT_LIMIT = 2**63
+"""Integers must fit a msgpack int 64 (signed), whatever language reads them."""
+
+Shape = tuple[int | None, ...]
+"""An array shape; ``None`` marks a dimension whose length the message decides (K obstacles, T tasks)."""
+
+
+class ProtocolError(ValueError):
+    """A payload that is not a valid message of this protocol.
+
+    Attributes:
+        reason: one line saying what is wrong, naming the field when there is one.
+        kind: the class of the problem: ``"encoding"`` (not msgpack), ``"envelope"`` (not a map, or no
+            usable ``v``/``type``), ``"version"``, ``"type"`` (unknown or unexpected message type),
+            ``"fields"`` (missing or extra fields), ``"value"`` (wrong type, shape, range or a
+            non-finite number) or ``"robot_id"`` (outside ``0 <= id < n_robots``).
+    """
+
+    def __init__(self, reason: str, kind: str = "value") -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.kind = kind
+
+
+def _type_name(value: Any) -> str:
+    return type(value).__name__
+
+
+def _is_integer(value: Any) -> bool:
+    if type(value) is int:  # the common case first: these checks run for every field of every message
+        return True
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_number(value: Any) -> bool:
+    return type(value) is float or _is_integer(value) or isinstance(value, np.floating)
+
+
+class FieldKind(ABC):
+    """How one message field is validated and written on the wire."""
+
+    @abstractmethod
+    def coerce(self, name: str, value: Any) -> Any:
+        """Validate ``value`` for field ``name`` and return its canonical form.
+
+        Raises:
+            ProtocolError: (kind ``"value"``) naming the field and the problem.
+        """
+
+    def to_wire(self, value: Any) -> Any:
+        """The canonical value as msgpack-ready data (the identity for scalars)."""
+        return value
+
+
+class Integer(FieldKind):
+    """An integer with a lower bound, at most 2**63 - 1; msgpack int on the wire."""
+
+    def __init__(self, minimum: int = 0) -> None:
+        self.minimum = minimum
+
+    def coerce(self, name: str, value: Any) -> int:
+        if not _is_integer(value):
+            raise ProtocolError(f"field {name!r}: expected an integer, got {_type_name(value)}")
+        if not self.minimum <= int(value) < _INT_LIMIT:
+            raise ProtocolError(f"field {name!r}: {int(value)} is outside [{self.minimum}, 2**63)")
+        return int(value)
+
+
+class Real(FieldKind):
+    """A finite real number; msgpack float 64 on the wire (integers are accepted and converted)."""
+
+    def coerce(self, name: str, value: Any) -> float:
+        if not _is_number(value):
+            raise ProtocolError(f"field {name!r}: expected a number, got {_type_name(value)}")
+        number = float(value)
+        if not math.isfinite(number):
+            raise ProtocolError(f"field {name!r}: {number} is not finite")
+        return number
+
+
+class Flag(FieldKind):
+    """A boolean; msgpack true/false on the wire."""
+
+    def coerce(self, name: str, value: Any) -> bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise ProtocolError(f"field {name!r}: expected a boolean, got {_type_name(value)}")
+        return bool(value)
+
+
+class Text(FieldKind):
+    """A UTF-8 string, optionally one of a fixed set; msgpack str on the wire."""
+
+    def __init__(self, choices: tuple[str, ...] | None = None) -> None:
+        self.choices = choices
+
+    def coerce(self, name: str, value: Any) -> str:
+        if not isinstance(value, str):
+            raise ProtocolError(f"field {name!r}: expected a string, got {_type_name(value)}")
+        if self.choices is not None and value not in self.choices:
+            raise ProtocolError(f"field {name!r}: {value!r} is not one of {', '.join(self.choices)}")
+        return value
+
+
+class RealMap(FieldKind):
+    """A map from non-empty strings to finite real numbers; msgpack map of str -> float 64."""
+
+    def coerce(self, name: str, value: Any) -> dict[str, float]:
+        if not isinstance(value, Mapping):
+            raise ProtocolError(f"field {name!r}: expected a map, got {_type_name(value)}")
+        out = {}
+        for key, number in value.items():
+            if not isinstance(key, str) or not key:
+                raise ProtocolError(f"field {name!r}: keys must be non-empty strings, got {key!r}")
+            out[key] = Real().coerce(f"{name}.{key}", number)
+        return out
+
+
+class Array(FieldKind):
+    """A read-only numpy array of fixed dtype and (partly) fixed shape; nested msgpack arrays on the wire.
+
+    A float array accepts numbers (integers are converted to float64) and must be finite; a bool array
+    accepts booleans only. An array of shape ``(None, 2)`` is written ``[[x0, y0], [x1, y1], ...]``.
+    """
+
+    def __init__(self, shape: Shape, dtype: type = np.float64) -> None:
+        self.shape = shape
+        self.dtype = np.dtype(dtype)
+        self._leaf_ok = _is_number if self.dtype.kind == "f" else (lambda v: isinstance(v, (bool, np.bool_)))
+        self._what = "numbers" if self.dtype.kind == "f" else "booleans"
+
+    def coerce(self, name: str, value: Any) -> np.ndarray:
+        array = (
+            self._from_ndarray(name, value)
+            if isinstance(value, np.ndarray)
+            else self._from_lists(name, value)
+        )
+        if self.dtype.kind == "f" and not np.isfinite(array).all():
+            raise ProtocolError(f"field {name!r}: contains a non-finite number")
+        array.setflags(write=False)
+        return array
+
+    def to_wire(self, value: np.ndarray) -> list:
+        return value.tolist()
+
+    def _from_ndarray(self, name: str, value: np.ndarray) -> np.ndarray:
+        allowed = "fiu" if self.dtype.kind == "f" else "b"
+        if value.dtype.kind not in allowed:
+            raise ProtocolError(f"field {name!r}: expected an array of {self._what}, got dtype {value.dtype}")
+        self._check_shape(name, value.shape)
+        return np.array(value, dtype=self.dtype)
+
+    def _from_lists(self, name: str, value: Any) -> np.ndarray:
+        self._check_nested(name, value, self.shape)
+        # reshape gives an empty (0, 2) array its declared rank, which np.array([]) alone loses.
+        return np.array(value, dtype=self.dtype).reshape((-1, *self.shape[1:]))
+
+    def _check_nested(self, name: str, value: Any, shape: Shape) -> None:
+        if not isinstance(value, (list, tuple)):
+            wanted = _shape_text(self.shape)
+            raise ProtocolError(
+                f"field {name!r}: expected an array of shape {wanted}, got {_type_name(value)}"
+            )
+        if shape[0] is not None and len(value) != shape[0]:
+            raise ProtocolError(
+                f"field {name!r}: expected shape {_shape_text(self.shape)}, got length {len(value)}"
+            )
+        if len(shape) > 1:
+            for item in value:
+                self._check_nested(name, item, shape[1:])
+            return
+        for item in value:
+            if not self._leaf_ok(item):
+                raise ProtocolError(f"field {name!r}: expected {self._what}, got {_type_name(item)}")
+
+    def _check_shape(self, name: str, shape: tuple[int, ...]) -> None:
+        fits = len(shape) == len(self.shape) and all(
+            want is None or want == got for want, got in zip(self.shape, shape, strict=True)
+        )
+        if not fits:
+            raise ProtocolError(f"field {name!r}: expected shape {_shape_text(self.shape)}, got {shape}")
+
+
+def _shape_text(shape: Shape) -> str:
+    return (
+        "("
+        + ", ".join("n" if dim is None else str(dim) for dim in shape)
+        + (",)" if len(shape) == 1 else ")")
+    )
+
+
+def pack(data: Mapping[str, Any]) -> bytes:
+    """Serialise a map of msgpack-ready values; floats are always written as float 64."""
+    return msgpack.packb(data, use_bin_type=True, use_single_float=False)
+
+
+def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Parse a payload that must be exactly one msgpack map with string keys.
+
+    Raises:
+        ProtocolError: kind ``"encoding"`` if the bytes are not one msgpack object, ``"envelope"`` if
+            the object is not a map.
+    """
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except Exception as error:  # msgpack raises several unrelated types for malformed input
+        detail = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
+        raise ProtocolError(f"payload is not valid msgpack ({detail})", "encoding") from None
+    if not isinstance(data, dict):
+        raise ProtocolError(f"payload is a msgpack {_type_name(data)}, not a map", "envelope")
+    return data

@@ -1,0 +1,234 @@
+"""Zenoh session configuration shared by every process, and the quality of service of every stream.
+
+Every process takes the same connection flags as zenoh-python's examples (``--mode``, ``-e``, ``-l``,
+``-c``, ``--cfg KEY:VALUE``) plus ``--lease``. Defaults are for one machine: multicast scouting off (it
+picks a real network interface), listening on ``tcp/127.0.0.1:0`` rather than every interface, and a
+1.5 s lease so a hung process leaves the swarm quickly. Gossip scouting stays on: it is how peers
+that all connect to one endpoint discover each other and form a mesh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # zenoh is imported where a config is built, so argument parsing stays light
+    import zenoh
+
+MODES = ("peer", "client", "router")
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+DEFAULT_LEASE_S = 1.5
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh connection flags to ``parser`` (read them back with ``zenoh_config_from_args``)."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--mode",
+        "-m",
+        choices=MODES,
+        default=None,
+        help="Zenoh session mode (default: the file's, else peer)",
+    )
+    group.add_argument(
+        "--connect",
+        "-e",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="endpoint to connect to (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        "-l",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help=f"endpoint to listen on (repeatable; default {LOOPBACK_LISTEN})",
+    )
+    group.add_argument("--config", "-c", metavar="FILE", help="a Zenoh JSON5 configuration file")
+    group.add_argument(
+        "--cfg",
+        metavar="KEY:VALUE",
+        action="append",
+        default=[],
+        help="set a Zenoh configuration key to a JSON5 value, e.g. --cfg='transport/unicast/max_links:2' "
+        "(repeatable)",
+    )
+    scouting = group.add_mutually_exclusive_group()
+    scouting.add_argument(
+        "--no-multicast-scouting",
+        dest="multicast_scouting",
+        action="store_false",
+        help="disable multicast scouting (the default)",
+    )
+    scouting.add_argument(
+        "--multicast-scouting",
+        dest="multicast_scouting",
+        action="store_true",
+        help="enable multicast scouting",
+    )
+    parser.set_defaults(multicast_scouting=False)
+    group.add_argument(
+        "--lease",
+        type=float,
+        default=DEFAULT_LEASE_S,
+        metavar="SECONDS",
+        help=f"transport lease: a silent peer is dropped after this long (default {DEFAULT_LEASE_S})",
+    )
+
+
+def parse_override(text: str) -> tuple[str, str]:
+    """Split one ``KEY:VALUE`` override at its first colon (values such as endpoints contain colons).
+
+    Raises:
+        ValueError: if there is no colon or the key is empty.
+    """
+    key, sep, value = text.partition(":")
+    if not sep or not key:
+        raise ValueError(f"expected KEY:VALUE (VALUE in JSON5), got {text!r}")
+    return key, value
+
+
+def zenoh_config(
+    mode: str | None = "peer",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | Path | None = None,
+    overrides: Iterable[str | tuple[str, str]] = (),
+    multicast: bool = False,
+    lease_s: float = DEFAULT_LEASE_S,
+) -> zenoh.Config:
+    """Build a Zenoh configuration.
+
+    Applied in this order, later winning: the file (or Zenoh's defaults), ``mode``, endpoints,
+    multicast, lease, then ``overrides``.
+
+    Args:
+        mode: ``"peer"``, ``"client"`` or ``"router"``; None keeps the file's (Zenoh's default: peer).
+        connect: endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``.
+        listen: endpoints to listen on; when empty and the file sets none, ``tcp/127.0.0.1:0``.
+        config_file: a Zenoh JSON5 configuration file.
+        overrides: ``"KEY:VALUE"`` strings or ``(key, json5_value)`` pairs.
+        multicast: enable multicast scouting.
+        lease_s: transport lease in seconds (``transport/link/tx/lease``).
+
+    Raises:
+        ValueError: unknown mode, non-positive lease or a malformed override.
+        zenoh.ZError: an unreadable file, unknown key or invalid value.
+    """
+    import zenoh
+
+    if mode is not None and mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if not lease_s > 0:
+        raise ValueError(f"lease must be positive, got {lease_s} s")
+    config = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
+    if mode is not None:
+        config.insert_json5("mode", json.dumps(mode))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+        # Zenoh's own default listens on every interface ([::]); a local swarm must not.
+        config.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    config.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
+    for override in overrides:
+        key, value = parse_override(override) if isinstance(override, str) else override
+        config.insert_json5(key, value)
+    return config
+
+
+def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The configuration described by the flags of ``add_zenoh_arguments``."""
+    return zenoh_config(
+        mode=args.mode,
+        connect=args.connect,
+        listen=args.listen,
+        config_file=args.config,
+        overrides=args.cfg,
+        multicast=args.multicast_scouting,
+        lease_s=args.lease,
+    )
+
+
+@dataclass(frozen=True)
+class StreamQoS:
+    """How one stream is published.
+
+    Attributes:
+        congestion: ``"block"`` (wait for the queue; never lose) or ``"drop"`` (discard when full).
+        priority: a Zenoh priority name in lower case: ``"interactive_high"``, ``"data"``,
+            ``"data_low"``, ...
+        express: send at once instead of batching.
+        reliable: ask for reliable links (``False``: best effort is acceptable).
+    """
+
+    congestion: str
+    priority: str
+    express: bool
+    reliable: bool
+
+
+STREAMS = ("state", "pose", "command", "tick", "control", "telemetry", "scenario")
+"""Every stream name ``Transport.put`` accepts. ``scenario`` is the QoS of queries and their replies."""
+
+_BARRIER = StreamQoS("block", "data", express=False, reliable=True)
+_LATEST = StreamQoS("drop", "data", express=True, reliable=False)
+_CONTROL = StreamQoS("block", "interactive_high", express=False, reliable=True)
+
+QOS: Mapping[str, Mapping[str, StreamQoS]] = {
+    # A message lost in lockstep costs a whole deadline, so nothing may be dropped.
+    "lockstep": {
+        "state": _BARRIER,
+        "pose": _BARRIER,
+        "command": _BARRIER,
+        "tick": _BARRIER,
+        "control": _CONTROL,
+        "telemetry": StreamQoS("block", "data_low", express=False, reliable=True),
+        "scenario": _CONTROL,
+    },
+    # Free-running: fresher data replaces older, so a dropped sample is only a stale one.
+    "realtime": {
+        "state": _LATEST,
+        "pose": _LATEST,
+        "command": _LATEST,
+        "tick": _LATEST,
+        "control": _CONTROL,
+        "telemetry": StreamQoS("drop", "data_low", express=False, reliable=False),
+        "scenario": _CONTROL,
+    },
+}
+"""Stream QoS by mode, then by stream; control and configuration ride a higher priority, always BLOCK."""
+
+
+QOS_MODES = tuple(QOS)
+
+
+def check_qos_mode(mode: str) -> str:
+    """Return ``mode`` if it is one of ``QOS_MODES``.
+
+    Raises:
+        ValueError: otherwise.
+    """
+    if mode not in QOS:
+        raise ValueError(f"QoS mode must be one of {', '.join(QOS_MODES)}, got {mode!r}")
+    return mode
+
+
+def stream_qos(mode: str, stream: str) -> StreamQoS:
+    """The QoS of ``stream`` in ``mode``.
+
+    Raises:
+        ValueError: unknown mode or stream.
+    """
+    check_qos_mode(mode)
+    if stream not in QOS[mode]:
+        raise ValueError(f"unknown stream {stream!r}; streams are {', '.join(STREAMS)}")
+    return QOS[mode][stream]

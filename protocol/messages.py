@@ -1,0 +1,375 @@
+"""The protocol's messages: frozen dataclasses, validated on construction, and their msgpack codec.
+
+Every message is a msgpack map ``{"v": PROTOCOL_VERSION, "type": TYPE, <field>: <value>, ...}`` with
+exactly the fields of its dataclass (PROTOCOL.md is the normative description). Vectors are read-only
+numpy arrays (float64 or bool). Constructing a message checks every field the same way ``decode``
+does, so an invalid message can neither be received nor sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from nsb_swarm.protocol.codec import (
+    Array,
+    FieldKind,
+    Flag,
+    Integer,
+    ProtocolError,
+    Real,
+    RealMap,
+    Text,
+    pack,
+    unpack_map,
+)
+from nsb_swarm.protocol.keys import PROTOCOL_VERSION
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "Command",
+    "Control",
+    "CONTROL_KINDS",
+    "Message",
+    "MESSAGE_TYPES",
+    "Pose",
+    "ProtocolError",
+    "SensedState",
+    "Telemetry",
+    "Tick",
+    "decode",
+    "decode_scenario",
+    "encode",
+    "encode_scenario",
+]
+
+CONTROL_KINDS = ("start", "stop", "pause", "resume")
+"""The values of ``Control.kind``."""
+
+_ENVELOPE = ("v", "type")
+_SCENARIO_TYPE = "scenario"
+
+
+@functools.cache
+def _kinds(cls: type[Message]) -> tuple[tuple[str, FieldKind], ...]:
+    """Each field's name and kind, in declaration order."""
+    return tuple((spec.name, spec.metadata["kind"]) for spec in dataclasses.fields(cls))
+
+
+def _wire(kind: FieldKind, doc: str) -> Any:
+    """A dataclass field checked by ``kind``; ``doc`` states its meaning and unit."""
+    return field(metadata={"kind": kind, "doc": doc})
+
+
+def _robot_id() -> Any:
+    return _wire(Integer(), "robot id, 0 <= id < N")
+
+
+def _tick() -> Any:
+    return _wire(Integer(), "tick index k, counted from 0")
+
+
+def _stamp() -> Any:
+    return _wire(Real(), "sender's wall clock when sent, seconds since the Unix epoch")
+
+
+class Message:
+    """Base of every message: validation on construction, equality of values (arrays element-wise).
+
+    Subclasses are frozen dataclasses with ``eq=False`` whose fields are declared with a ``FieldKind``;
+    ``TYPE`` is the message's tag on the wire.
+    """
+
+    TYPE: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        for name, kind in _kinds(type(self)):
+            object.__setattr__(self, name, kind.coerce(name, getattr(self, name)))
+        self._check()
+
+    def _check(self) -> None:
+        """Checks across fields; the default has none."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_same(getattr(self, name), getattr(other, name)) for name, _ in _kinds(type(self)))
+
+    __hash__ = None  # equality compares array contents, which do not hash
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and bool(np.array_equal(a, b))
+    return a == b
+
+
+@dataclass(frozen=True, eq=False)
+class SensedState(Message):
+    """World -> robot i, once per tick: what robot i senses at tick k.
+
+    Attributes:
+        tick: tick index k.
+        t: simulated time of tick k, seconds.
+        robot_id: the robot this state is for.
+        position: the robot's true position p_i, metres, shape (2,).
+        obstacles: centres p_o of the K obstacles within sensing range, metres, shape (K, 2).
+        d_o: safety distance of each of those obstacles, measured from its centre, metres, shape (K,).
+        goal: the goal point p_g, metres, shape (2,).
+    """
+
+    TYPE: ClassVar[str] = "sensed_state"
+    tick: int = _tick()
+    t: float = _wire(Real(), "simulated time of tick k, seconds")
+    robot_id: int = _robot_id()
+    position: np.ndarray = _wire(Array((2,)), "true position p_i, metres")
+    obstacles: np.ndarray = _wire(Array((None, 2)), "obstacle centres within sensing range, metres")
+    d_o: np.ndarray = _wire(Array((None,)), "safety distance of each obstacle from its centre, metres")
+    goal: np.ndarray = _wire(Array((2,)), "goal point p_g, metres")
+
+    def _check(self) -> None:
+        if self.obstacles.shape[0] != self.d_o.shape[0]:
+            raise ProtocolError(
+                f"fields 'obstacles' and 'd_o' disagree: {self.obstacles.shape[0]} obstacles, "
+                f"{self.d_o.shape[0]} safety distances"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class Pose(Message):
+    """Robot i -> swarm: its position at tick k.
+
+    Attributes:
+        robot_id: the sender.
+        tick: the tick the position belongs to (realtime mode: the last state received).
+        t: simulated time of that tick, seconds.
+        position: p_i, metres, shape (2,).
+        stamp: sender's wall clock when sent, seconds since the Unix epoch.
+    """
+
+    TYPE: ClassVar[str] = "pose"
+    robot_id: int = _robot_id()
+    tick: int = _tick()
+    t: float = _wire(Real(), "simulated time of the tick, seconds")
+    position: np.ndarray = _wire(Array((2,)), "position p_i, metres")
+    stamp: float = _stamp()
+
+
+@dataclass(frozen=True, eq=False)
+class Command(Message):
+    """Robot i -> world: its velocity for tick k and what the controller saw computing it.
+
+    Attributes:
+        robot_id: the sender.
+        tick: the tick this command answers.
+        velocity: u_i (eq. 18), metres per second, shape (2,).
+        active: which of the robot's T stack tasks were active, highest priority first, shape (T,).
+        V: 1/2 (sigma~_o^2 + sigma~_g^2), the cascade's Lyapunov value, square metres.
+        independence: independence margin J_g N_o J_g^T (sin^2 of the obstacle/goal angle), no unit.
+        singular: whether the obstacle and goal tasks were (nearly) dependent.
+        stalled: whether the robot is stopped short of the goal.
+        neighbours_heard: how many neighbour poses the command used.
+        max_age: age of the oldest neighbour pose used: ticks (lockstep) or seconds (realtime); 0 when
+            none was used.
+        stamp: sender's wall clock when sent, seconds since the Unix epoch.
+    """
+
+    TYPE: ClassVar[str] = "command"
+    robot_id: int = _robot_id()
+    tick: int = _tick()
+    velocity: np.ndarray = _wire(Array((2,)), "velocity u_i, metres per second")
+    active: np.ndarray = _wire(Array((None,), np.bool_), "active flag of each stack task, highest first")
+    V: float = _wire(Real(), "Lyapunov value 1/2 (sigma~_o^2 + sigma~_g^2), square metres")
+    independence: float = _wire(Real(), "independence margin J_g N_o J_g^T, no unit")
+    singular: bool = _wire(Flag(), "obstacle and goal tasks (nearly) dependent")
+    stalled: bool = _wire(Flag(), "stopped short of the goal")
+    neighbours_heard: int = _wire(Integer(), "number of neighbour poses used")
+    max_age: float = _wire(Real(), "age of the oldest neighbour pose used: ticks (lockstep) or seconds")
+    stamp: float = _stamp()
+
+
+@dataclass(frozen=True, eq=False)
+class Tick(Message):
+    """World -> all: tick k has started; which robots are members.
+
+    Attributes:
+        tick: tick index k.
+        t: simulated time of tick k, seconds.
+        live: membership mask over robot ids 0..N-1, shape (N,).
+        stamp: sender's wall clock when sent, seconds since the Unix epoch.
+    """
+
+    TYPE: ClassVar[str] = "tick"
+    tick: int = _tick()
+    t: float = _wire(Real(), "simulated time of tick k, seconds")
+    live: np.ndarray = _wire(Array((None,), np.bool_), "live flag of each robot id 0..N-1")
+    stamp: float = _stamp()
+
+
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """World -> all: a change of the run's state.
+
+    Attributes:
+        kind: one of ``CONTROL_KINDS``.
+        reason: free text for people (may be empty).
+        stamp: sender's wall clock when sent, seconds since the Unix epoch.
+    """
+
+    TYPE: ClassVar[str] = "control"
+    kind: str = _wire(Text(CONTROL_KINDS), "start, stop, pause or resume")
+    reason: str = _wire(Text(), "free text, may be empty")
+    stamp: float = _stamp()
+
+
+@dataclass(frozen=True, eq=False)
+class Telemetry(Message):
+    """Robot i -> anyone: named numbers for monitoring (free-form, not used by the control loop).
+
+    Attributes:
+        robot_id: the sender.
+        fields: name -> finite number; units are part of the name by convention (``cpu_s``).
+    """
+
+    TYPE: ClassVar[str] = "telemetry"
+    robot_id: int = _robot_id()
+    fields: dict[str, float] = _wire(RealMap(), "name -> finite number")
+
+
+MESSAGE_TYPES: Mapping[str, type[Message]] = {
+    cls.TYPE: cls for cls in (SensedState, Pose, Command, Tick, Control, Telemetry)
+}
+"""Every message class by its wire tag."""
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message to its msgpack map (see PROTOCOL.md)."""
+    data: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": msg.TYPE}
+    for name, kind in _kinds(type(msg)):
+        data[name] = kind.to_wire(getattr(msg, name))
+    return pack(data)
+
+
+def decode(
+    payload: bytes | bytearray | memoryview,
+    expected: type[Message] | tuple[type[Message], ...] | None = None,
+    n_robots: int | None = None,
+    robot_id: int | None = None,
+) -> Message:
+    """Parse and validate one message.
+
+    Args:
+        payload: the bytes received.
+        expected: the message class(es) acceptable here; None accepts any.
+        n_robots: when given, a ``robot_id`` must satisfy 0 <= id < n_robots and a ``Tick``'s ``live``
+            mask must have n_robots entries.
+        robot_id: when given, the message's ``robot_id`` must equal it (pass the id of the key the
+            message came on, ``Keys.robot_id(sample.key)``, so no robot can speak for another).
+
+    Returns:
+        The message, with every field validated.
+
+    Raises:
+        ProtocolError: the first problem found, with a reason naming it.
+    """
+    data = unpack_map(payload)
+    cls = _message_class(data, expected)
+    names = [name for name, _ in _kinds(cls)]
+    _check_field_names(cls.TYPE, data, names)
+    msg = cls(**{name: data[name] for name in names})
+    if n_robots is not None:
+        _check_robots(msg, n_robots)
+    if robot_id is not None and getattr(msg, "robot_id", robot_id) != robot_id:
+        raise ProtocolError(
+            f"{msg.TYPE}: robot id {msg.robot_id} sent on the key of robot {robot_id}", "robot_id"
+        )
+    return msg
+
+
+def _check_version(data: Mapping[str, Any]) -> None:
+    if "v" not in data:
+        raise ProtocolError("missing protocol version field 'v'", "envelope")
+    version = data["v"]
+    if type(version) is not int or version != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"protocol version {version!r}, this receiver speaks {PROTOCOL_VERSION}", "version"
+        )
+
+
+def _message_class(data: Mapping[str, Any], expected: type | tuple[type, ...] | None) -> type[Message]:
+    _check_version(data)
+    tag = data.get("type")
+    if not isinstance(tag, str):
+        raise ProtocolError(f"missing or non-string message 'type' ({tag!r})", "envelope")
+    cls = MESSAGE_TYPES.get(tag)
+    if cls is None:
+        raise ProtocolError(f"unknown message type {tag!r}", "type")
+    wanted = expected if isinstance(expected, tuple) else (expected,)
+    if expected is not None and cls not in wanted:
+        names = " or ".join(w.TYPE for w in wanted)
+        raise ProtocolError(f"unexpected message type {tag!r} (expected {names})", "type")
+    return cls
+
+
+def _check_field_names(tag: str, data: Mapping[str, Any], names: list[str]) -> None:
+    missing = [name for name in names if name not in data]
+    if missing:
+        raise ProtocolError(f"{tag}: missing field(s) {', '.join(missing)}", "fields")
+    if len(data) == len(names) + len(_ENVELOPE):  # every field and the envelope, hence nothing else
+        return
+    extra = sorted(repr(key) for key in data if key not in names and key not in _ENVELOPE)
+    if extra:
+        raise ProtocolError(f"{tag}: unknown field(s) {', '.join(extra)}", "fields")
+
+
+def _check_robots(msg: Message, n_robots: int) -> None:
+    robot_id = getattr(msg, "robot_id", None)
+    if robot_id is not None and robot_id >= n_robots:
+        raise ProtocolError(f"{msg.TYPE}: unknown robot id {robot_id} (swarm of {n_robots})", "robot_id")
+    if isinstance(msg, Tick) and msg.live.shape[0] != n_robots:
+        raise ProtocolError(f"tick: 'live' has {msg.live.shape[0]} entries for a swarm of {n_robots}")
+
+
+def encode_scenario(scenario: Mapping[str, Any]) -> bytes:
+    """Serialise the scenario, a plain map of msgpack-able data (numpy arrays and scalars allowed).
+
+    The wire form is ``{"v": PROTOCOL_VERSION, "type": "scenario", "scenario": {...}}``; numpy arrays
+    become (nested) arrays, tuples become arrays.
+    """
+    if not isinstance(scenario, Mapping):
+        raise TypeError(f"a scenario is a mapping, got {type(scenario).__name__}")
+    envelope = {"v": PROTOCOL_VERSION, "type": _SCENARIO_TYPE, "scenario": _plain(scenario)}
+    return pack(envelope)
+
+
+def _plain(value: Any) -> Any:
+    """Numpy arrays and scalars as plain Python values; everything else as it is."""
+    if isinstance(value, Mapping):
+        return {key: _plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    return value
+
+
+def decode_scenario(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Parse a scenario payload; arrays come back as lists.
+
+    Raises:
+        ProtocolError: not msgpack, not a map, wrong version, not a scenario, or a payload whose
+            ``scenario`` field is missing, not a map, or accompanied by other fields.
+    """
+    data = unpack_map(payload)
+    _check_version(data)
+    if data.get("type") != _SCENARIO_TYPE:
+        raise ProtocolError(f"unexpected message type {data.get('type')!r} (expected scenario)", "type")
+    _check_field_names(_SCENARIO_TYPE, data, ["scenario"])
+    if not isinstance(data["scenario"], dict):
+        raise ProtocolError(f"scenario: expected a map, got {type(data['scenario']).__name__}")
+    return data["scenario"]
