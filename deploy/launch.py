@@ -122,9 +122,13 @@ class Swarm:
 
     def start(self, name: str, argv: list[str]) -> Child:
         """Fork a child running ``nsb-swarm <argv>``."""
-        process = _FORK.Process(target=_child, args=(argv,), name=name, daemon=False)
+        return self.start_target(name, _child, (argv,), argv)
+
+    def start_target(self, name: str, target, args: tuple, argv: list[str] | None = None) -> Child:
+        """Fork a child running ``target(*args)`` (which should end with ``os._exit``)."""
+        process = _FORK.Process(target=target, args=args, name=name, daemon=False)
         process.start()
-        child = Child(name, argv, process)
+        child = Child(name, argv or [], process)
         self.children[name] = child
         return child
 

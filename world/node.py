@@ -111,6 +111,7 @@ class WorldResult:
     ticks_per_s: float
     join_s: float
     stop_reason: str
+    tick_wall_s: list[float]
 
 
 class WorldNode:
@@ -146,6 +147,7 @@ class WorldNode:
         self.builder = RunBuilder(scenario)
         self.tick = 0
         self.misses = 0
+        self.tick_started: list[float] = []
         self.bodies: dict[int, np.ndarray] = {}
         self.stop_reason = ""
 
@@ -183,6 +185,7 @@ class WorldNode:
             ticks_per_s=self.tick / wall if wall > 0 else float("nan"),
             join_s=joined - start,
             stop_reason=self.stop_reason or "horizon reached",
+            tick_wall_s=[t - joined for t in self.tick_started],
         )
 
     # --- membership and commands -----------------------------------------------------------------------
@@ -254,6 +257,7 @@ class WorldNode:
 
     def _announce(self) -> None:
         """Tick k with its live mask, then each live robot's sensed state."""
+        self.tick_started.append(time.monotonic())
         t = self.tick * self.scenario.dt
         live = self.members.live.copy()
         self._put(self.keys.tick, Tick(tick=self.tick, t=t, live=live, stamp=time.time()), "tick")

@@ -1,0 +1,382 @@
+"""``nsb-swarm bench swarm``: lockstep ticks per second of the distributed swarm, and a raw Zenoh baseline
+that moves the same messages per tick between the same number of processes with no control logic.
+
+Per tick both move: one tick announcement (heard by N robots), N sensed states, N poses each heard by
+the N-1 others, and N commands. The baseline's payloads have the sizes of the swarm's encoded messages
+but are neither built nor validated; its robots wait for the same barrier (all N-1 poses) and its world
+for all N commands. The swarm's overhead is the ratio of the two rates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import queue
+import struct
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nsb_swarm.deploy.launch import Swarm, new_run_id
+
+DEFAULT_SIZES = (21, 41, 100)
+_TICK = struct.Struct("<q")
+
+
+def describe_machine() -> dict[str, Any]:
+    """CPU model, core count and the versions that matter for these figures."""
+    import zenoh
+
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "zenoh": getattr(zenoh, "__version__", "unknown"),
+        "platform": platform.platform(),
+    }
+
+
+# --- the raw baseline ---------------------------------------------------------------------------------
+
+
+def _raw_session(listen: bool, endpoint: str):
+    import zenoh
+
+    from nsb_swarm.protocol.config import zenoh_config
+
+    if listen:
+        return zenoh.open(zenoh_config(listen=[endpoint], multicast=False))
+    return zenoh.open(zenoh_config(connect=[endpoint], multicast=False))
+
+
+def _block_publisher(session, key: str):
+    import zenoh
+
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results) -> None:
+    """The baseline's world: tick + N states out, N commands in, per tick."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        with _raw_session(True, endpoint) as session:
+            session.declare_subscriber(
+                f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
+            )
+            joined = set()
+            session.liveliness().declare_subscriber(
+                f"raw/{run}/ready/*", lambda s: joined.add(str(s.key_expr)), history=True
+            )
+            tick_pub = _block_publisher(session, f"raw/{run}/tick")
+            states = [_block_publisher(session, f"raw/{run}/robot/{i}/state") for i in range(n)]
+            start = time.monotonic()
+            while len(joined) < n:
+                time.sleep(0.01)
+            join_s = time.monotonic() - start
+            padding = {name: b"\0" * max(size - _TICK.size, 0) for name, size in sizes.items()}
+            stamps = []
+            for k in range(ticks):
+                stamps.append(time.monotonic())
+                head = _TICK.pack(k)
+                tick_pub.put(head + padding["tick"])
+                for pub in states:
+                    pub.put(head + padding["state"])
+                got = 0
+                while got < n:
+                    if _TICK.unpack_from(inbox.get(timeout=30.0))[0] == k:
+                        got += 1
+            stamps.append(time.monotonic())
+            session.put(f"raw/{run}/stop", b"")
+            results.put({"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps]})
+            results.close()
+            results.join_thread()  # the queue's feeder thread must flush before os._exit
+    finally:
+        os._exit(0)
+
+
+def _raw_agent(endpoint: str, run: str, i: int, n: int, sizes: dict) -> None:
+    """A baseline robot: on state k, pose out, wait for the N-1 other poses of k, command out."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        with _raw_session(False, endpoint) as session:
+            session.declare_subscriber(
+                f"raw/{run}/robot/{i}/state", lambda s: inbox.put(("s", s.payload.to_bytes()))
+            )
+            session.declare_subscriber(
+                f"raw/{run}/robot/*/pose", lambda s: inbox.put(("p", s.payload.to_bytes()))
+            )
+            session.declare_subscriber(f"raw/{run}/tick", lambda s: inbox.put(("t", b"")))
+            session.declare_subscriber(f"raw/{run}/stop", lambda s: inbox.put(("x", b"")))
+            pose = _block_publisher(session, f"raw/{run}/robot/{i}/pose")
+            command = _block_publisher(session, f"raw/{run}/robot/{i}/command")
+            # Peers do not forward for each other: wait until every robot's token is heard directly (the
+            # mesh has formed), then say so; the world starts once every robot is ready.
+            seen: set[str] = set()
+            session.liveliness().declare_subscriber(
+                f"raw/{run}/alive/*", lambda s: seen.add(str(s.key_expr)), history=True
+            )
+            session.liveliness().declare_token(f"raw/{run}/alive/{i}")
+            deadline = time.monotonic() + 60.0
+            while len(seen) < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            session.liveliness().declare_token(f"raw/{run}/ready/{i}")
+            pose_pad = b"\0" * max(sizes["pose"] - _TICK.size - 8, 0)
+            command_pad = b"\0" * max(sizes["command"] - _TICK.size, 0)
+            heard: dict[int, int] = {}
+            while True:
+                kind, payload = inbox.get(timeout=60.0)
+                if kind == "x":
+                    break
+                if kind == "p":
+                    k = _TICK.unpack_from(payload)[0]
+                    heard[k] = heard.get(k, 0) + 1
+                    continue
+                if kind != "s":
+                    continue
+                k = _TICK.unpack_from(payload)[0]
+                pose.put(_TICK.pack(k) + struct.pack("<q", i) + pose_pad)
+                while heard.get(k, 0) < n:  # N-1 others plus our own echo on the wildcard
+                    kind, payload = inbox.get(timeout=30.0)
+                    if kind == "p":
+                        kk = _TICK.unpack_from(payload)[0]
+                        heard[kk] = heard.get(kk, 0) + 1
+                heard.pop(k, None)
+                command.put(_TICK.pack(k) + command_pad)
+    finally:
+        os._exit(0)
+
+
+# --- measuring -----------------------------------------------------------------------------------------
+
+
+class ProcessSampler:
+    """CPU time and memory of a set of processes, sampled while they run (they exit at the end)."""
+
+    def __init__(self, pids: dict[str, int]) -> None:
+        import psutil
+
+        self.procs = {}
+        for name, pid in pids.items():
+            try:
+                self.procs[name] = psutil.Process(pid)
+            except psutil.Error:
+                continue
+        self.cpu: dict[str, float] = {}
+        self.rss: dict[str, int] = {}
+        self.uss: dict[str, int] = {}
+
+    def sample(self) -> None:
+        """Read every process's CPU time so far and its memory now."""
+        import psutil
+
+        for name, proc in self.procs.items():
+            try:
+                times = proc.cpu_times()
+                self.cpu[name] = times.user + times.system
+                memory = proc.memory_full_info()
+                self.rss[name] = max(self.rss.get(name, 0), memory.rss)
+                self.uss[name] = max(self.uss.get(name, 0), memory.uss)
+            except psutil.Error:
+                continue
+
+
+def _watch(swarm: Swarm, world, sampler: ProcessSampler, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while world.process.is_alive():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the run did not finish within {timeout_s} s")
+        sampler.sample()
+        world.process.join(0.25)
+
+
+def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
+    """Ticks per second after the first ``warmup`` ticks (start-up and mesh forming excluded)."""
+    stamps = np.asarray(tick_wall_s)
+    if len(stamps) <= warmup + 1:
+        return float("nan")
+    return (len(stamps) - 1 - warmup) / (stamps[-1] - stamps[warmup])
+
+
+def _per_agent(sampler: ProcessSampler, prefix: str, ticks: int) -> dict[str, float]:
+    names = [name for name in sampler.cpu if name.startswith(prefix)]
+    cpu = np.array([sampler.cpu[name] for name in names])
+    rss = np.array([sampler.rss[name] for name in names]) / 2**20
+    uss = np.array([sampler.uss[name] for name in names]) / 2**20
+    return {
+        "cpu_s_mean": float(cpu.mean()),
+        "cpu_ms_per_tick_mean": float(cpu.mean() / ticks * 1e3),
+        "rss_mb_mean": float(rss.mean()),
+        "rss_mb_max": float(rss.max()),
+        "uss_mb_mean": float(uss.mean()),
+    }
+
+
+def message_sizes(n: int) -> dict[str, int]:
+    """Encoded sizes of the swarm's messages for N robots (what the baseline's payloads mimic)."""
+    from nsb_swarm.protocol.messages import Command, Pose, SensedState, Tick, encode
+    from nsb_swarm.world.scenario import load_case
+
+    scenario = load_case("a", overrides={"robots.count": n})
+    k = len(scenario.obstacle_radii)
+    state = SensedState(
+        tick=1,
+        t=0.1,
+        robot_id=1,
+        position=np.ones(2),
+        obstacles=np.ones((k, 2)),
+        d_o=np.ones(k),
+        goal=np.ones(2),
+    )
+    command = Command(
+        robot_id=1,
+        tick=1,
+        velocity=np.ones(2),
+        active=np.ones(3, bool),
+        V=1.0,
+        independence=1.0,
+        singular=False,
+        stalled=False,
+        neighbours_heard=n - 1,
+        max_age=0.0,
+        stamp=time.time(),
+    )
+    return {
+        "tick": len(encode(Tick(tick=1, t=0.1, live=np.ones(n, bool), stamp=time.time()))),
+        "state": len(encode(state)),
+        "pose": len(encode(Pose(robot_id=1, tick=1, t=0.1, position=np.ones(2), stamp=time.time()))),
+        "command": len(encode(command)),
+    }
+
+
+def bench_raw(n: int, ticks: int, warmup: int) -> dict[str, Any]:
+    """The raw Zenoh baseline with ``n`` robot processes for ``ticks`` ticks."""
+    import multiprocessing
+
+    results = multiprocessing.get_context("fork").Queue()
+    run = new_run_id()
+    sizes = message_sizes(n)
+    with Swarm(run_id=run) as swarm:
+        endpoint = swarm.endpoint()
+        world = swarm.start_target("world", _raw_world, (endpoint, run, n, ticks, sizes, results))
+        for i in range(n):
+            swarm.start_target(f"robot {i}", _raw_agent, (endpoint, run, i, n, sizes))
+        sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
+        _watch(swarm, world, sampler, timeout_s=600)
+        out = results.get(timeout=10)
+    return {
+        "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
+        "join_s": out["join_s"],
+        "agents": _per_agent(sampler, "robot", ticks),
+        "message_bytes": sizes,
+    }
+
+
+def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", settings=()) -> dict[str, Any]:
+    """The real swarm (launcher, world and robot processes) with ``n`` robots for ``ticks`` ticks."""
+    from nsb_swarm.world.scenario import load_case
+
+    overrides = {"robots.count": n, **dict(settings)}
+    scenario = load_case("a", overrides=overrides)
+    horizon = ticks * scenario.dt
+    sets = [f"--set=robots.count={n}", f"--set=run.horizon={horizon!r}"]
+    sets += [f"--set={key}={json.dumps(value)}" for key, value in settings]
+    with tempfile.TemporaryDirectory() as out, Swarm(topology=topology) as swarm:
+        world = swarm.start_world(["--case", "a", *sets], ["--out", out, "--join-timeout", "120"])
+        for i in range(n):
+            swarm.start_agent(i)
+        sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
+        _watch(swarm, world, sampler, timeout_s=900)
+        network = json.loads((Path(out) / "world.json").read_text())
+    per_tick = network["streams"]
+    return {
+        "ticks_per_s": _steady_rate(network["tick_wall_s"], warmup),
+        "join_s": network["join_s"],
+        "deadline_misses": network["deadline_misses"],
+        "agents": _per_agent(sampler, "robot", ticks),
+        "messages_per_tick": {
+            "sent": n + 1 + n + n,  # tick + states + poses + commands
+            "delivered": n + n + n * n + n,  # tick to N, N states, N poses to N subscribers, N commands
+        },
+        "world_streams": per_tick,
+    }
+
+
+def run(args) -> int:
+    """The ``bench swarm`` command: print a table and write JSON."""
+    results: dict[str, Any] = {"machine": describe_machine(), "sizes": {}}
+    print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
+    for n in args.robots:
+        ticks = args.ticks or max(60, int(6000 / n))
+        row = {"ticks": ticks}
+        row["raw"] = bench_raw(n, ticks, args.warmup)
+        row["swarm"] = bench_lockstep(n, ticks, args.warmup, args.topology)
+        row["ratio"] = row["swarm"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+        results["sizes"][str(n)] = row
+        print(_row(n, row), flush=True)
+    Path(args.out).write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _row(n: int, row: dict) -> str:
+    s, r = row["swarm"], row["raw"]
+    return (
+        f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  raw {r['ticks_per_s']:7.1f} ticks/s  "
+        f"ratio {row['ratio']:.2f}  join {s['join_s']:.2f} s  agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} "
+        f"ms/tick  RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
+        f"deliveries/tick {s['messages_per_tick']['delivered']}"
+    )
+
+
+def add_arguments(parser) -> None:
+    """Flags of ``bench swarm``."""
+    parser.add_argument(
+        "--robots",
+        type=int,
+        nargs="+",
+        default=list(DEFAULT_SIZES),
+        metavar="N",
+        help=f"swarm sizes to measure (default: {' '.join(map(str, DEFAULT_SIZES))})",
+    )
+    parser.add_argument("--ticks", type=int, metavar="K", help="ticks per run (default: max(60, 6000 / N))")
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=10,
+        metavar="W",
+        help="ticks excluded from the rate (start-up, mesh forming; default 10)",
+    )
+    parser.add_argument(
+        "--topology",
+        choices=("peer", "router"),
+        default="peer",
+        help="topology of the swarm runs (the baseline is always peer; default peer)",
+    )
+    parser.add_argument(
+        "--out",
+        default="bench-swarm.json",
+        metavar="FILE",
+        help="JSON results file (default bench-swarm.json)",
+    )
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
