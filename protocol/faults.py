@@ -396,8 +396,8 @@ class _Stage:
         """The fault's effect on one message."""
         raise NotImplementedError
 
-    def count(self, item: _Item, what: str, n: int = 1) -> None:
-        self.counts[item.stream][what] += n
+    def count(self, item: _Item, what: str) -> None:
+        self.counts[item.stream][what] += 1
 
     def release(self) -> list[_Item]:
         """Messages held back, handed on when the fault is deactivated."""
@@ -407,13 +407,14 @@ class _Stage:
 class _Partition(_Stage):
     RANK = 0
 
-    def __init__(self, *args: Any, own: int | None, peer: Callable[[_Item], int | None]) -> None:
+    def __init__(self, *args: Any, own: int | None) -> None:
         super().__init__(*args)
         self.own = own
-        self.peer = peer
 
     def apply(self, item: _Item) -> list[_Item]:
-        if self.spec.cuts(self.own, self.peer(item)):
+        # The other end is the robot in the key, or the world when the key names none or this very robot.
+        peer = robot_in_key(item.lane[-1])
+        if self.spec.cuts(self.own, None if peer == self.own else peer):
             self.count(item, "dropped")
             return []
         return [item]
@@ -689,7 +690,7 @@ class FaultyTransport(TransportWrapper):
     def _new_stage(self, fault_id: str, spec: FaultSpec) -> _Stage:
         args = (fault_id, spec, self._rng.spawn(1)[0], next(self._activations))
         if isinstance(spec, PartitionSpec):
-            return _Partition(*args, own=self.robot_id, peer=self._message_peer)
+            return _Partition(*args, own=self.robot_id)
         if isinstance(spec, ReorderSpec):
             return _Reorder(*args, on_timeout=self._hold_timer)
         return _STAGES[type(spec)](*args)
@@ -791,11 +792,6 @@ class FaultyTransport(TransportWrapper):
         with self._lock:
             now = self._flow(stage.expire(lane, token), after=stage.order)
         _deliver(now)
-
-    def _message_peer(self, item: _Item) -> int | None:
-        """The robot at the other end of a message, None for the world (see ``PartitionSpec``)."""
-        peer = robot_in_key(item.lane[-1])
-        return None if peer == self.robot_id else peer
 
     # --- liveliness under partitions ---
 
