@@ -1,25 +1,30 @@
 """The robot node: one robot's NSB controller wrapped in a process that talks to the swarm.
 
 The node fetches the scenario from the world's queryable, holds a liveliness token while it runs, and for
-every tick the world announces it publishes its pose, gathers its neighbours' poses and sends its
-velocity command. The control law is ``robot_velocity``, the very function the reference simulator's
-per-robot engine calls, so with the same inputs the command is the same to the last bit.
+every sensed state the world sends it publishes its pose, gathers the poses of the neighbours the state
+lists and sends its velocity command. The control law is ``robot_velocity``, the very function the
+reference simulator's per-robot engine calls, so with the same inputs the command is the same to the bit.
 
-Lockstep: the command for tick k is computed once the tick-k poses of every live neighbour are in, or when
-``pose_deadline_s`` passes (then with the freshest pose of each neighbour, and the age recorded).
+Lockstep: the command for tick k is computed once the tick-k poses of every listed neighbour are in, or
+when ``pose_deadline_s`` passes (then with the freshest pose of each neighbour, and the age recorded).
 Realtime: the command is computed as soon as a sensed state arrives, with the latest poses.
+
+Neighbours are heard by key expression: the swarm-wide ``robot/*/pose`` when every robot interacts with
+every other, or one ``robot/{j}/pose`` subscription per listed neighbour when the interaction function
+has compact support smaller than the arena (then far-apart robots exchange nothing).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from nsb_swarm.agent.controller import robot_velocity
+from nsb_swarm.agent.controller import ControlOutput, robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.messages import (
@@ -28,13 +33,12 @@ from nsb_swarm.protocol.messages import (
     Pose,
     SensedState,
     Telemetry,
-    Tick,
     decode_scenario,
     encode,
 )
 from nsb_swarm.protocol.stats import StreamStats
-from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
-from nsb_swarm.world.scenario import Scenario
+from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
+from nsb_swarm.world.scenario import Scenario, interaction_reach
 
 _LOG = logging.getLogger("nsb_swarm.agent")
 
@@ -49,11 +53,11 @@ class AgentOptions:
         robot_id: this robot's id, 0 <= id < N.
         mode: ``"lockstep"`` (wait for the neighbours' poses of each tick) or ``"realtime"``.
         pose_deadline_s: lockstep: the longest wait for the neighbours' poses of one tick, seconds.
-        retransmit_s: lockstep: while waiting, re-publish the own pose this often, seconds (covers links
-            between robots that form after the first publication; a repeated pose is idempotent).
+        retransmit_s: lockstep: while waiting, re-publish the own pose and ask for the missing
+            neighbours' latched poses this often, seconds.
         startup_timeout_s: the longest wait for the world's scenario, seconds.
-        world_timeout_s: how long the robot waits for a world that has gone (it may be restarted) before
-            it gives up, seconds.
+        world_timeout_s: how long the robot waits for a world that has gone (it may be restarted and
+            resume) before it gives up, seconds.
     """
 
     robot_id: int
@@ -65,33 +69,78 @@ class AgentOptions:
 
 
 class NeighbourTable:
-    """The swarm as one robot knows it: the freshest pose of every robot and when it was taken."""
+    """The swarm as one robot knows it: the freshest pose of every robot, its tick and its time."""
 
     def __init__(self, n_robots: int) -> None:
         """An empty table for ``n_robots`` robots (positions unknown, nan)."""
         self.positions = np.full((n_robots, 2), np.nan)
         self.ticks = np.full(n_robots, -1, dtype=np.int64)
-        self.stamps = np.full(n_robots, np.nan)
+        self.times = np.full(n_robots, np.nan)
 
     def update(self, pose: Pose) -> bool:
         """Keep ``pose`` if it is newer than what the table holds; returns whether it was kept."""
         j = pose.robot_id
-        if pose.tick < self.ticks[j]:
+        if pose.tick <= self.ticks[j]:
             return False
         self.positions[j] = pose.position
         self.ticks[j] = pose.tick
-        self.stamps[j] = pose.stamp
+        self.times[j] = pose.t
         return True
 
-    def forget(self, j: int) -> None:
-        """Drop robot ``j`` (it left the swarm)."""
-        self.positions[j] = np.nan
-        self.ticks[j] = -1
-        self.stamps[j] = np.nan
-
     def missing(self, expected: np.ndarray, tick: int) -> np.ndarray:
-        """Mask of the expected robots whose pose of ``tick`` (or later) has not arrived."""
-        return expected & (self.ticks < tick)
+        """Ids among ``expected`` whose pose of ``tick`` (or later) has not arrived."""
+        return expected[self.ticks[expected] < tick]
+
+
+def max_age(table: NeighbourTable, used: np.ndarray, state: SensedState, in_ticks: bool) -> float:
+    """Age of the oldest neighbour pose used: ticks (lockstep) or simulated seconds (realtime)."""
+    if not used.size:
+        return 0.0
+    ages = state.tick - table.ticks[used] if in_ticks else state.t - table.times[used]
+    return max(float(np.max(ages)), 0.0)
+
+
+def command_from(i: int, state: SensedState, out: ControlOutput, used: int, age: float) -> Command:
+    """The command message of robot ``i`` for ``state``'s tick from the controller's output."""
+    sigma_o = float(out.sigma_o[0])
+    return Command(
+        robot_id=i,
+        tick=state.tick,
+        velocity=out.u[0],
+        active=out.active[0],
+        V=float(out.V[0]),
+        independence=float(out.independence[0]),
+        singular=bool(out.singular[0]),
+        stalled=bool(out.stalled[0]),
+        neighbours_heard=used,
+        max_age=age,
+        saturated=bool(out.saturated[0]),
+        sigma_o=sigma_o if math.isfinite(sigma_o) else None,
+        stamp=time.time(),
+    )
+
+
+class PoseSubscriptions:
+    """Which pose keys a robot listens to: the swarm-wide wildcard, or one key per listed neighbour."""
+
+    def __init__(self, transport: Transport, keys: Keys, sink, per_neighbour: bool) -> None:
+        self.transport, self.keys, self.sink = transport, keys, sink
+        self.per_neighbour = per_neighbour
+        self.handles: dict[int, Handle] = {}
+        if not per_neighbour:
+            transport.subscribe_callback(keys.poses, sink)
+
+    def follow(self, neighbours: np.ndarray) -> list[int]:
+        """Listen to exactly ``neighbours`` (per-neighbour mode); returns the ids newly subscribed."""
+        if not self.per_neighbour:
+            return []
+        wanted = set(neighbours.tolist())
+        for j in set(self.handles) - wanted:
+            self.handles.pop(j).undeclare()
+        added = sorted(wanted - set(self.handles))
+        for j in added:
+            self.handles[j] = self.transport.subscribe_callback(self.keys.pose(j), self.sink)
+        return added
 
 
 class RobotNode:
@@ -105,15 +154,13 @@ class RobotNode:
         self.keys = keys
         self.options = options
         self.i = options.robot_id
-        self.stats = {name: StreamStats(name) for name in ("state", "tick", "pose", "control", "command")}
+        self.stats = {name: StreamStats(name) for name in ("state", "pose", "control", "command")}
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.stopping = asyncio.Event()
         self.stop_reason = ""
-        self.world_present = True
-        self.live: np.ndarray | None = None
-        self.live_tick = -1
+        self.world_gone_since: float | None = None
         self.state: SensedState | None = None
-        self.commands_sent = 0
+        self.last_pose: bytes | None = None
 
     def stop(self, reason: str) -> None:
         """Ask the node to finish (from a signal handler, say)."""
@@ -123,35 +170,24 @@ class RobotNode:
 
     async def run(self) -> str:
         """Join the swarm and follow the world's ticks; returns why the node stopped."""
-        scenario = await self._fetch_scenario()
-        self.n = scenario.n_robots
-        self.scenario = scenario
+        self.scenario = await self._fetch_scenario()
+        self.n = self.scenario.n_robots
         self.table = NeighbourTable(self.n)
-        for keyexpr in (self.keys.state(self.i), self.keys.tick, self.keys.control, self.keys.poses):
+        per_neighbour = math.isfinite(interaction_reach(self.scenario))
+        self.poses = PoseSubscriptions(self.transport, self.keys, self.events.push, per_neighbour)
+        for keyexpr in (self.keys.state(self.i), self.keys.control):
             self.transport.subscribe_callback(keyexpr, self.events.push)
+        self.transport.serve(self.keys.pose(self.i), lambda: self.last_pose)
         self.transport.liveliness_callback(self.keys.world_alive, self.events.push)
         # The token comes last: when the world sees it, this robot already listens to its state.
         self.transport.declare_token(self.keys.alive(self.i))
         try:
-            if self.options.mode == "lockstep":
-                await self._lockstep()
-            else:
-                await self._realtime()
+            await self._follow_ticks()
         except InboxClosedError:
             pass
         finally:
             self._report_counters()
         return self.stop_reason or "inbox closed"
-
-    def _report_counters(self) -> None:
-        """Publish this robot's per-stream counters (sent, received, invalid, dropped) as telemetry."""
-        fields = {
-            f"{name}.{counter}": float(value)
-            for name, stats in self.stats.items()
-            for counter, value in stats.as_dict().items()
-        }
-        telemetry = Telemetry(robot_id=self.i, fields=fields)
-        self.transport.put(self.keys.telemetry(self.i), encode(telemetry), "telemetry")
 
     async def _fetch_scenario(self) -> Scenario:
         loop = asyncio.get_running_loop()
@@ -167,164 +203,121 @@ class RobotNode:
             f"robot {self.i}: no scenario on {self.keys.scenario} within {self.options.startup_timeout_s} s"
         )
 
+    def _report_counters(self) -> None:
+        """Publish this robot's per-stream counters (sent, received, invalid, dropped) as telemetry."""
+        fields = {
+            f"{name}.{counter}": float(value)
+            for name, stats in self.stats.items()
+            for counter, value in stats.as_dict().items()
+        }
+        self.transport.put(self.keys.telemetry(self.i), encode(Telemetry(self.i, fields)), "telemetry")
+
     # --- receiving -------------------------------------------------------------------------------------
 
     def _handle(self, item: Sample | LivelinessEvent) -> None:
         """Fold one event into the node's state; invalid payloads are counted and dropped."""
         if isinstance(item, LivelinessEvent):
-            self.world_present = item.alive
-            self._world_gone_since = None if item.alive else time.monotonic()
-            return
-        key = item.key
-        if key == self.keys.tick:
-            tick = self.stats["tick"].decode_or_count(item.payload, Tick, key=key)
-            if tick is not None and tick.live.shape == (self.n,) and tick.tick > self.live_tick:
-                self.live, self.live_tick = np.asarray(tick.live), tick.tick
-                self._forget_departed()
-        elif key == self.keys.control:
-            control = self.stats["control"].decode_or_count(item.payload, Control, key=key)
+            self.world_gone_since = None if item.alive else time.monotonic()
+        elif item.key == self.keys.control:
+            control = self.stats["control"].decode_or_count(item.payload, Control, key=item.key)
             if control is not None and control.kind == "stop":
                 self.stop(f"stopped by the world: {control.reason}")
-        elif key == self.keys.state(self.i):
-            state = self.stats["state"].decode_or_count(item.payload, SensedState, self.n, key=key)
-            if state is not None and state.robot_id == self.i and self._newer(state):
+        elif item.key == self.keys.state(self.i):
+            state = self.stats["state"].decode_or_count(
+                item.payload, SensedState, self.n, key=item.key, robot_id=self.i
+            )
+            if state is not None and (self.state is None or state.tick > self.state.tick):
                 self.state = state
+            elif state is not None:
+                self.stats["state"].dropped += 1
         else:
             self._handle_pose(item)
 
     def _handle_pose(self, item: Sample) -> None:
-        pose = self.stats["pose"].decode_or_count(item.payload, Pose, self.n, key=item.key)
-        if pose is None:
-            return
-        if pose.robot_id == self.i:
-            return  # our own pose, heard through the swarm's wildcard subscription
-        if pose.robot_id != self._key_robot(item.key):
-            self.stats["pose"].dropped += 1  # a pose claiming another robot's key
-            return
-        if not self.table.update(pose):
-            self.stats["pose"].dropped += 1
+        robot = _robot_of(self.keys, item.key)
+        if robot == self.i:
+            return  # our own pose, heard through the swarm-wide subscription
+        pose = self.stats["pose"].decode_or_count(item.payload, Pose, self.n, key=item.key, robot_id=robot)
+        if pose is not None and not self.table.update(pose):
+            self.stats["pose"].dropped += 1  # an older or repeated pose
 
-    def _key_robot(self, key: str) -> int:
-        try:
-            return self.keys.robot_id(key)
-        except ValueError:
-            return -1
-
-    def _newer(self, state: SensedState) -> bool:
-        return self.state is None or state.tick > self.state.tick
-
-    def _forget_departed(self) -> None:
-        for j in np.flatnonzero(~self.live):
-            if self.table.ticks[j] >= 0:
-                self.table.forget(int(j))
-
-    async def _next_event(self, timeout: float | None) -> bool:
-        """Wait for events (at most ``timeout`` s) and fold them all in; False on timeout."""
-        if not await self.events.wait(timeout):
-            if self.events.closed:
-                raise InboxClosedError
-            return False
+    async def _next_events(self, timeout: float) -> None:
+        """Wait for events (at most ``timeout`` s) and fold them all in."""
+        if not await self.events.wait(max(timeout, 0.0)) and self.events.closed:
+            raise InboxClosedError
         for item in self.events.drain():
             self._handle(item)
-        self._check_world()
-        return True
-
-    def _check_world(self) -> None:
-        gone = getattr(self, "_world_gone_since", None)
+        gone = self.world_gone_since
         if gone is not None and time.monotonic() - gone > self.options.world_timeout_s:
             self.stop(f"the world has been gone for more than {self.options.world_timeout_s} s")
 
-    # --- lockstep --------------------------------------------------------------------------------------
+    # --- the tick --------------------------------------------------------------------------------------
 
-    async def _lockstep(self) -> None:
+    async def _follow_ticks(self) -> None:
         done = -1
         while not self.stopping.is_set():
-            state = await self._await_state(after=done)
-            if state is None:
+            if self.state is None or self.state.tick <= done:
+                await self._next_events(timeout=1.0)
                 continue
+            state = self.state
+            added = self.poses.follow(state.neighbours)
             self._publish_pose(state)
-            await self._await_poses(state)
-            self._send_command(state, age_unit_ticks=True)
+            if self.options.mode == "lockstep":
+                await self._await_poses(state, asked=added)
+            self._send_command(state)
             done = state.tick
 
-    async def _await_state(self, after: int) -> SensedState | None:
-        """The newest sensed state later than tick ``after`` together with its tick's live mask."""
-        while not self.stopping.is_set():
-            state = self.state
-            if state is not None and state.tick > after and self.live_tick >= state.tick:
-                return state
-            await self._next_event(timeout=1.0)
-        return None
-
-    def _expected(self) -> np.ndarray:
-        expected = self.live.copy()
-        expected[self.i] = False
-        return expected
-
-    async def _await_poses(self, state: SensedState) -> None:
+    async def _await_poses(self, state: SensedState, asked: list[int]) -> None:
+        """Wait for the listed neighbours' tick-k poses, re-publishing ours and asking for theirs."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.pose_deadline_s
-        next_retransmit = loop.time() + self.options.retransmit_s
-        while self.table.missing(self._expected(), state.tick).any() and not self.stopping.is_set():
+        if asked:
+            await self._ask_for_poses(asked)  # new subscriptions may have missed this tick's poses
+        next_retry = loop.time() + self.options.retransmit_s
+        while (
+            missing := self.table.missing(state.neighbours, state.tick)
+        ).size and not self.stopping.is_set():
             now = loop.time()
-            if now >= deadline or (self.state is not None and self.state.tick > state.tick):
+            if now >= deadline or self.state.tick > state.tick:
                 return  # deadline passed, or the world moved on without us: use the freshest we have
-            if now >= next_retransmit:
+            if now >= next_retry:
                 self._publish_pose(state)
-                next_retransmit = now + self.options.retransmit_s
-            await self._next_event(timeout=min(deadline, next_retransmit) - now)
+                await self._ask_for_poses(missing.tolist())
+                next_retry = loop.time() + self.options.retransmit_s
+            await self._next_events(timeout=min(deadline, next_retry) - loop.time())
 
-    # --- realtime --------------------------------------------------------------------------------------
-
-    async def _realtime(self) -> None:
-        done = -1
-        while not self.stopping.is_set():
-            state = await self._await_state(after=done)
-            if state is None:
-                continue
-            for item in self.events.drain():
-                self._handle(item)
-            state = self.state
-            self._publish_pose(state)
-            self._send_command(state, age_unit_ticks=False)
-            done = state.tick
+    async def _ask_for_poses(self, robots: list[int]) -> None:
+        """Query the latched poses of ``robots`` and fold in the answers."""
+        timeout = self.options.retransmit_s
+        answers = await asyncio.gather(*(self.transport.query(self.keys.pose(j), timeout) for j in robots))
+        for samples in answers:
+            for sample in samples:
+                self._handle_pose(sample)
 
     # --- sending ---------------------------------------------------------------------------------------
 
     def _publish_pose(self, state: SensedState) -> None:
         pose = Pose(robot_id=self.i, tick=state.tick, t=state.t, position=state.position, stamp=time.time())
-        self.transport.put(self.keys.pose(self.i), encode(pose), "pose")
+        self.last_pose = encode(pose)
+        self.transport.put(self.keys.pose(self.i), self.last_pose, "pose")
         self.stats["pose"].sent += 1
 
-    def _send_command(self, state: SensedState, age_unit_ticks: bool) -> None:
-        known = self._expected() & (self.table.ticks >= 0)
+    def _send_command(self, state: SensedState) -> None:
+        used = state.neighbours[self.table.ticks[state.neighbours] >= 0]
+        known = np.zeros(self.n, dtype=bool)
+        known[used] = True
         positions = self.table.positions.copy()
         positions[self.i] = state.position
-        out = robot_velocity(
-            self.i, positions, known, state.obstacles, state.d_o, state.goal, self.scenario.params
-        )
-        if known.any():
-            ages = (
-                state.tick - self.table.ticks[known]
-                if age_unit_ticks
-                else time.time() - self.table.stamps[known]
-            )
-            max_age = float(np.max(ages))
-        else:
-            max_age = 0.0
-        command = Command(
-            robot_id=self.i,
-            tick=state.tick,
-            velocity=out.u[0],
-            active=out.active[0],
-            V=float(out.V[0]),
-            independence=float(out.independence[0]),
-            singular=bool(out.singular[0]),
-            stalled=bool(out.stalled[0]),
-            neighbours_heard=int(known.sum()),
-            max_age=max(max_age, 0.0),
-            stamp=time.time(),
-        )
+        params = self.scenario.params
+        out = robot_velocity(self.i, positions, known, state.obstacles, state.d_o, state.goal, params)
+        age = max_age(self.table, used, state, in_ticks=self.options.mode == "lockstep")
+        command = command_from(self.i, state, out, int(used.size), age)
         self.transport.put(self.keys.command(self.i), encode(command), "command")
         self.stats["command"].sent += 1
-        self.commands_sent += 1
+
+
+def _robot_of(keys: Keys, key: str) -> int:
+    try:
+        return keys.robot_id(key)
+    except ValueError:
+        return -1

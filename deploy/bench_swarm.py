@@ -336,8 +336,9 @@ def _row(n: int, row: dict) -> str:
     s, r = row["swarm"], row["raw"]
     return (
         f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  raw {r['ticks_per_s']:7.1f} ticks/s  "
-        f"ratio {row['ratio']:.2f}  join {s['join_s']:.2f} s  agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} "
-        f"ms/tick  RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
+        f"ratio {row['ratio']:.2f}  join {s['join_s']:.2f} s  "
+        f"agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} ms/tick  "
+        f"RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
         f"deliveries/tick {s['messages_per_tick']['delivered']}"
     )
 

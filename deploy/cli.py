@@ -20,7 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The full argument parser of ``nsb-swarm`` with every sub-command."""
     parser = argparse.ArgumentParser(
         prog="nsb-swarm",
-        description="Null-Space-based Behavioral swarm control: simulate, launch and test robot swarms over Zenoh.",
+        description="Null-Space-based Behavioral swarm control: simulate, launch and test robot swarms "
+        "over Zenoh.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in command_modules():

@@ -51,6 +51,10 @@ def _is_integer(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
+def _is_flag(value: Any) -> bool:
+    return isinstance(value, (bool, np.bool_))
+
+
 def _is_number(value: Any) -> bool:
     return type(value) is float or _is_integer(value) or isinstance(value, np.floating)
 
@@ -86,9 +90,17 @@ class Integer(FieldKind):
 
 
 class Real(FieldKind):
-    """A finite real number; msgpack float 64 on the wire (integers are accepted and converted)."""
+    """A finite real number; msgpack float 64 on the wire (integers are accepted and converted).
 
-    def coerce(self, name: str, value: Any) -> float:
+    With ``optional=True`` the value may also be absent: None, msgpack nil on the wire.
+    """
+
+    def __init__(self, optional: bool = False) -> None:
+        self.optional = optional
+
+    def coerce(self, name: str, value: Any) -> float | None:
+        if value is None and self.optional:
+            return None
         if not _is_number(value):
             raise ProtocolError(f"field {name!r}: expected a number, got {_type_name(value)}")
         number = float(value)
@@ -144,8 +156,9 @@ class Array(FieldKind):
     def __init__(self, shape: Shape, dtype: type = np.float64) -> None:
         self.shape = shape
         self.dtype = np.dtype(dtype)
-        self._leaf_ok = _is_number if self.dtype.kind == "f" else (lambda v: isinstance(v, (bool, np.bool_)))
-        self._what = "numbers" if self.dtype.kind == "f" else "booleans"
+        kind = self.dtype.kind
+        self._leaf_ok = {"f": _is_number, "i": _is_integer}.get(kind, _is_flag)
+        self._what = {"f": "numbers", "i": "integers"}.get(kind, "booleans")
 
     def coerce(self, name: str, value: Any) -> np.ndarray:
         array = (
@@ -155,6 +168,8 @@ class Array(FieldKind):
         )
         if self.dtype.kind == "f" and not np.isfinite(array).all():
             raise ProtocolError(f"field {name!r}: contains a non-finite number")
+        if self.dtype.kind == "i" and array.size and not 0 <= array.min() <= array.max() < _INT_LIMIT:
+            raise ProtocolError(f"field {name!r}: integers must be in [0, 2**63)")
         array.setflags(write=False)
         return array
 
@@ -162,7 +177,7 @@ class Array(FieldKind):
         return value.tolist()
 
     def _from_ndarray(self, name: str, value: np.ndarray) -> np.ndarray:
-        allowed = "fiu" if self.dtype.kind == "f" else "b"
+        allowed = {"f": "fiu", "i": "iu"}.get(self.dtype.kind, "b")
         if value.dtype.kind not in allowed:
             raise ProtocolError(f"field {name!r}: expected an array of {self._what}, got dtype {value.dtype}")
         self._check_shape(name, value.shape)

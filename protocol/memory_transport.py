@@ -54,7 +54,7 @@ class MemoryBus:
         """Register a subscription; returns the function that removes it."""
         return self._register(self._subscribers, (keyexpr, callback))
 
-    def serve(self, key: str, handler: Callable[[], bytes]) -> Remover:
+    def serve(self, key: str, handler: Callable[[], bytes | None]) -> Remover:
         """Register a queryable; returns the function that removes it."""
         return self._register(self._queryables, (key, handler))
 
@@ -68,9 +68,12 @@ class MemoryBus:
         replies = []
         for key, handler in targets:
             try:
-                replies.append(Sample(key, bytes(handler())))
+                payload = handler()
             except Exception:
                 _LOG.warning("queryable %s failed", key, exc_info=True)
+                continue
+            if payload is not None:
+                replies.append(Sample(key, bytes(payload)))
         return replies
 
     def add_token(self, key: str) -> Remover:
@@ -165,7 +168,7 @@ class MemoryTransport(Transport):
         self._check_open()
         return self._own(Handle(self.bus.add_token(concrete_key(key))))
 
-    def serve(self, key: str, handler: Callable[[], bytes]) -> Handle:
+    def serve(self, key: str, handler: Callable[[], bytes | None]) -> Handle:
         self._check_open()
         return self._own(Handle(self.bus.serve(concrete_key(key), handler)))
 

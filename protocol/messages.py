@@ -121,6 +121,9 @@ class SensedState(Message):
         obstacles: centres p_o of the K obstacles within sensing range, metres, shape (K, 2).
         d_o: safety distance of each of those obstacles, measured from its centre, metres, shape (K,).
         goal: the goal point p_g, metres, shape (2,).
+        neighbours: ids of the robots whose tick-k poses this robot is to use: every other live robot
+            that can interact with it this tick (all of them unless the interactions have compact
+            support), ascending, shape (M,).
     """
 
     TYPE: ClassVar[str] = "sensed_state"
@@ -131,8 +134,11 @@ class SensedState(Message):
     obstacles: np.ndarray = _wire(Array((None, 2)), "obstacle centres within sensing range, metres")
     d_o: np.ndarray = _wire(Array((None,)), "safety distance of each obstacle from its centre, metres")
     goal: np.ndarray = _wire(Array((2,)), "goal point p_g, metres")
+    neighbours: np.ndarray = _wire(Array((None,), np.int64), "ids of the neighbours to hear this tick")
 
     def _check(self) -> None:
+        if self.robot_id in self.neighbours or (np.diff(self.neighbours) <= 0).any():
+            raise ProtocolError("field 'neighbours' must be ascending ids other than the robot's own")
         if self.obstacles.shape[0] != self.d_o.shape[0]:
             raise ProtocolError(
                 f"fields 'obstacles' and 'd_o' disagree: {self.obstacles.shape[0]} obstacles, "
@@ -176,6 +182,8 @@ class Command(Message):
         neighbours_heard: how many neighbour poses the command used.
         max_age: age of the oldest neighbour pose used: ticks (lockstep) or seconds (realtime); 0 when
             none was used.
+        saturated: whether the speed limit v_max scaled the command.
+        sigma_o: sigma_o - d_o of the nearest sensed obstacle, metres; absent (nil) when none is sensed.
         stamp: sender's wall clock when sent, seconds since the Unix epoch.
     """
 
@@ -190,6 +198,8 @@ class Command(Message):
     stalled: bool = _wire(Flag(), "stopped short of the goal")
     neighbours_heard: int = _wire(Integer(), "number of neighbour poses used")
     max_age: float = _wire(Real(), "age of the oldest neighbour pose used: ticks (lockstep) or seconds")
+    saturated: bool = _wire(Flag(), "the speed limit scaled the command")
+    sigma_o: float | None = _wire(Real(optional=True), "nearest obstacle's sigma_o - d_o, metres, or nil")
     stamp: float = _stamp()
 
 
@@ -333,6 +343,10 @@ def _check_robots(msg: Message, n_robots: int) -> None:
         raise ProtocolError(f"{msg.TYPE}: unknown robot id {robot_id} (swarm of {n_robots})", "robot_id")
     if isinstance(msg, Tick) and msg.live.shape[0] != n_robots:
         raise ProtocolError(f"tick: 'live' has {msg.live.shape[0]} entries for a swarm of {n_robots}")
+    if isinstance(msg, SensedState) and msg.neighbours.size and msg.neighbours[-1] >= n_robots:
+        raise ProtocolError(
+            f"sensed_state: unknown neighbour id {msg.neighbours[-1]} (swarm of {n_robots})", "robot_id"
+        )
 
 
 def encode_scenario(scenario: Mapping[str, Any]) -> bytes:

@@ -132,8 +132,9 @@ class Transport(ABC):
         """Hold a liveliness token on ``key`` until undeclared, the transport closed or the process gone."""
 
     @abstractmethod
-    def serve(self, key: str, handler: Callable[[], bytes]) -> Handle:
-        """Answer queries matching ``key`` with ``handler()`` (latched data such as the scenario).
+    def serve(self, key: str, handler: Callable[[], bytes | None]) -> Handle:
+        """Answer queries matching ``key`` with ``handler()`` (latched data such as the scenario); a
+        handler that returns None has nothing to say yet and sends no answer.
 
         ``handler`` may run on a transport thread: it should return prepared bytes, not compute. An
         exception in it is logged and the query gets no answer from this transport.
@@ -247,7 +248,7 @@ class TransportWrapper(Transport):
         self._check_open()
         return self.inner.declare_token(key)
 
-    def serve(self, key: str, handler: Callable[[], bytes]) -> Handle:
+    def serve(self, key: str, handler: Callable[[], bytes | None]) -> Handle:
         self._check_open()
         return self.inner.serve(key, handler)
 

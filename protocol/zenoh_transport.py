@@ -104,7 +104,7 @@ class ZenohTransport(Transport):
         token = self._session.liveliness().declare_token(concrete_key(key))
         return self._own(Handle(token.undeclare))
 
-    def serve(self, key: str, handler: Callable[[], bytes]) -> Handle:
+    def serve(self, key: str, handler: Callable[[], bytes | None]) -> Handle:
         self._check_open()
 
         def on_query(query: zenoh.Query) -> None:
@@ -114,7 +114,8 @@ class ZenohTransport(Transport):
                 except Exception:
                     _LOG.warning("queryable %s failed", key, exc_info=True)
                     return
-                query.reply(key, payload)
+                if payload is not None:
+                    query.reply(key, payload)
 
         queryable = self._session.declare_queryable(concrete_key(key), on_query, complete=True)
         return self._own(Handle(queryable.undeclare))

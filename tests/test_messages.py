@@ -41,14 +41,16 @@ flags = st.lists(st.booleans(), max_size=8)
 @st.composite
 def sensed_states(draw):
     k = draw(st.integers(0, 6))
+    robot_id = draw(index)
     return SensedState(
         tick=draw(index),
         t=draw(finite),
-        robot_id=draw(index),
+        robot_id=robot_id,
         position=draw(vec2),
         obstacles=draw(st.lists(vec2, min_size=k, max_size=k)),
         d_o=draw(st.lists(finite, min_size=k, max_size=k)),
         goal=draw(vec2),
+        neighbours=sorted(draw(st.sets(st.integers(0, 40), max_size=8)) - {robot_id}),
     )
 
 
@@ -65,6 +67,8 @@ commands = st.builds(
     stalled=st.booleans(),
     neighbours_heard=index,
     max_age=finite,
+    saturated=st.booleans(),
+    sigma_o=st.one_of(st.none(), finite),
     stamp=finite,
 )
 ticks = st.builds(Tick, tick=index, t=finite, live=flags, stamp=finite)
@@ -132,7 +136,7 @@ def test_arrays_are_read_only_float64_copies():
 
 
 def test_empty_obstacle_list_keeps_its_shape():
-    msg = decode(encode(SensedState(0, 0.0, 0, [0, 0], [], [], [1, 1])))
+    msg = decode(encode(SensedState(0, 0.0, 0, [0, 0], [], [], [1, 1], [])))
     assert msg.obstacles.shape == (0, 2)
     assert msg.d_o.shape == (0,)
 
@@ -161,6 +165,7 @@ def _state_map(**changes):
         "obstacles": [[1.0, 1.0]],
         "d_o": [2.0],
         "goal": [5.0, 5.0],
+        "neighbours": [1, 2],
     }
     data.update(changes)
     return data
@@ -168,7 +173,7 @@ def _state_map(**changes):
 
 _DELETE = object()
 _GOOD_COMMAND = msgpack.unpackb(
-    encode(Command(0, 0, [0.0, 0.0], [True], 0.0, 1.0, False, False, 0, 0.0, 0.0)), raw=False
+    encode(Command(0, 0, [0.0, 0.0], [True], 0.0, 1.0, False, False, 0, 0.0, False, None, 0.0)), raw=False
 )
 _GOOD_POSE = msgpack.packb(_pose_map())
 
@@ -299,8 +304,8 @@ def test_an_unexpected_type_is_refused_naming_what_was_expected():
     "msg",
     [
         Pose(robot_id=3, tick=0, t=0.0, position=[0, 0], stamp=0.0),
-        Command(3, 0, [0, 0], [], 0.0, 0.0, False, False, 0, 0.0, 0.0),
-        SensedState(0, 0.0, 3, [0, 0], [], [], [0, 0]),
+        Command(3, 0, [0, 0], [], 0.0, 0.0, False, False, 0, 0.0, False, -1.5, 0.0),
+        SensedState(0, 0.0, 3, [0, 0], [], [], [0, 0], [0, 1]),
         Telemetry(3, {}),
     ],
 )

@@ -182,3 +182,23 @@ def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_pat
     assert all(robots[str(i)]["pose.invalid"] >= 20 for i in range(9))
     assert all(robots[str(i)]["tick.invalid"] >= 20 for i in range(9))
     assert robots["1"]["state.invalid"] >= 20
+
+
+COMPACT = [
+    "controller.mu.centres=[-20.0, -10.0, -5.0, 0.0, 40.0, 80.0]",
+    "controller.mu.outputs=[-4.0, -1.5, -0.5, 0.0, 0.4, 0.0]",
+]
+"""A fuzzy mu with compact support sigma* + 80 m = 100 m: robots further apart do not interact."""
+
+
+@pytest.mark.timeout(300)
+def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path):
+    settings = [*COMPACT, "run.horizon=30.0"]
+    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+        code, err = finish(proc, 280)
+    assert code == 0, err
+    assert np.array_equal(trajectory(tmp_path)["positions"], reference_positions("a", _overrides(settings)))
+    world = world_json(tmp_path)
+    heard = sum(counters["pose.received"] for counters in world["robots"].values())
+    all_to_all = 300 * 21 * 20
+    assert heard < 0.8 * all_to_all, heard

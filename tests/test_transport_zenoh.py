@@ -380,7 +380,7 @@ async def test_two_processes_exchange_exact_messages(swarm):
     poses = world.subscribe(keys.pose(0))
     with child_process(ROBOT_CHILD, str(swarm.port), keys.run_id) as child:
         assert await asyncio.wait_for(alive.get(), 15) == LivelinessEvent(keys.alive(0), True)
-        state = SensedState(5, 0.1 + 0.2, 0, [1 / 3, -2.5e-308], [[1.0, 2.0]], [0.1], [500.0, 500.0])
+        state = SensedState(5, 0.1 + 0.2, 0, [1 / 3, -2.5e-308], [[1.0, 2.0]], [0.1], [500.0, 500.0], [1, 2])
         reply = await request(world, keys.state(0), encode(state), "state", poses)
         answer = decode(reply.payload, Pose)
         assert (answer.robot_id, answer.tick) == (0, 5)

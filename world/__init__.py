@@ -1,1 +1,2 @@
-"""The world: scenarios, integration, collisions, metrics, recording, the reference simulator, the world node."""
+"""The world: scenarios, integration, collisions, metrics, recording, the reference simulator and
+the world node."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,7 +38,7 @@ from nsb_swarm.protocol.messages import (
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
 from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
-from nsb_swarm.world.scenario import Scenario
+from nsb_swarm.world.scenario import Scenario, interaction_reach
 
 _LOG = logging.getLogger("nsb_swarm.world")
 
@@ -145,6 +146,7 @@ class WorldNode:
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.commands: dict[int, Command] = {}
         self.builder = RunBuilder(scenario)
+        self.reach = interaction_reach(scenario)
         self.tick = 0
         self.misses = 0
         self.tick_started: list[float] = []
@@ -167,6 +169,7 @@ class WorldNode:
         start = time.monotonic()
         await self._join()
         joined = time.monotonic()
+        self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
         try:
             if self.options.mode == "lockstep":
                 await self._lockstep()
@@ -264,6 +267,7 @@ class WorldNode:
         positions = self.builder.positions
         centres, d_o = self._obstacles()
         sensed = _sensed(positions, centres, d_o - self.scenario.safety_margin, self.scenario.sensing_range)
+        neighbours = interaction_neighbours(positions, live, self.reach)
         for i in np.flatnonzero(live):
             state = SensedState(
                 tick=self.tick,
@@ -273,6 +277,7 @@ class WorldNode:
                 obstacles=centres[sensed[i]],
                 d_o=d_o[sensed[i]],
                 goal=self.scenario.goal,
+                neighbours=np.flatnonzero(neighbours[i]),
             )
             self._put(self.keys.state(int(i)), state, "state")
 
@@ -304,8 +309,9 @@ class WorldNode:
             applied[i] = True
             u[i], active[i], heard[i] = c.velocity, c.active, c.neighbours_heard
             age[i] = c.max_age if not zero_order_hold else self.tick - c.tick
-            for name in ("V", "independence", "singular", "stalled"):
+            for name in ("V", "independence", "singular", "stalled", "saturated"):
                 monitor[name][i] = getattr(c, name)
+            monitor["sigma_o"][i] = np.nan if c.sigma_o is None else c.sigma_o
         live = self.members.live.copy()
         self.misses += int((live & ~applied).sum())
         extras = {"live": live, "deadline_miss": live & ~applied, "data_age": age, "neighbours_heard": heard}
@@ -376,6 +382,16 @@ class WorldNode:
             f"deadline misses {self.misses}"
         )
         print(line, end="\n" if final else "", file=sys.stderr, flush=True)
+
+
+def interaction_neighbours(positions: np.ndarray, live: np.ndarray, reach: float) -> np.ndarray:
+    """(N, N) bool: robot j is listed to robot i (both live, j != i, closer than ``reach``)."""
+    pair = live[:, None] & live[None, :]
+    np.fill_diagonal(pair, False)
+    if math.isinf(reach):
+        return pair
+    gaps = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    return pair & (gaps < reach)
 
 
 def _robot_of(keys: Keys, key: str) -> int:

@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from nsb_swarm.agent.controller import validate_params
-from nsb_swarm.agent.mu import validate_mu
+from nsb_swarm.agent.mu import mu_support, validate_mu
 from nsb_swarm.agent.params import PRESETS, ControllerParams, FuzzyMu, GaziPassinoMu, Mu
 
 if sys.version_info >= (3, 11):
@@ -759,7 +759,7 @@ def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
     centres, radii, margin = _read_obstacles(src, obstacle_rng, arena, tries)
     goal = _read_goal(src, goal_rng, arena, centres, radii + margin, tries)
     robots, contact, sensing = _read_robots(src, robot_rng, arena, centres, radii + margin, tries)
-    return Scenario(
+    scenario = Scenario(
         name=src.get("name", "str", Path(src.file).stem),
         seed=seed,
         dt=dt,
@@ -776,6 +776,11 @@ def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
         params=params,
         description=src.get("description", "str", ""),
     )
+    try:
+        interaction_reach(scenario)
+    except ValueError as error:
+        raise src.error("controller.mu", str(error)) from None
+    return scenario
 
 
 def parse_scenario(
@@ -835,3 +840,26 @@ def load_case(
 ) -> Scenario:
     """Read the packaged scenario of a Fig. 2 case; see ``parse_scenario`` for the other arguments."""
     return load_scenario(case_path(case), seed, overrides, allow_unstable_dt)
+
+
+def interaction_reach(scenario: Scenario) -> float:
+    """Distance beyond which two robots cannot affect each other's command, m (inf: everyone interacts).
+
+    With a compact-support mu that is its support plus a metre of slack, so that a pair at the border
+    is listed whatever rounding the two ends use; robots listed but beyond the support contribute an
+    exact zero. The barycentre task needs the whole swarm.
+
+    Raises:
+        ValueError: the scenario's task stack needs the whole swarm but mu has compact support, or the
+            collision task reaches further than mu.
+    """
+    support = mu_support(scenario.params.mu)
+    if not support < math.hypot(*scenario.arena):
+        return math.inf
+    if "barycentre" in scenario.params.stack:
+        raise ValueError("the barycentre task needs the whole swarm: it cannot run with a compact-support mu")
+    if "collision" in scenario.params.stack and scenario.params.d_c > support:
+        raise ValueError(
+            f"the collision distance d_c = {scenario.params.d_c} m exceeds mu's support {support} m"
+        )
+    return support + 1.0
