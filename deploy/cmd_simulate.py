@@ -78,11 +78,11 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(f"nsb-swarm simulate: {error}", file=sys.stderr)
         return 2
     metrics = write_run(run, args.out)
-    print(_simulate_summary(metrics, args.out))
+    print(simulate_summary(metrics, args.out))
     return 0
 
 
-def _simulate_summary(m: dict[str, Any], out: str) -> str:
+def simulate_summary(m: dict[str, Any], out: str) -> str:
     goal, hits = m["goal"], m["collisions"]
     within = "yes" if goal["converged"] else "no"
     reached = (

@@ -5,8 +5,9 @@ nanoseconds), so a recording of a deterministic run is itself deterministic:
 
 - ``TOPIC_SCENE`` (``foxglove.SceneUpdate``): robots as spheres coloured by state, short trails,
   obstacles as cylinders with their safety circles, the goal with its radius and the arena's border;
-- ``TOPIC_ROBOTS`` (JSON): per-robot positions, velocities, live flags, active tasks and monitor values,
-  one array per quantity indexed by robot (Foxglove paths such as ``/nsb/robots.monitor.V[3]``);
+- ``TOPIC_ROBOTS`` (JSON): per-robot positions, velocities, live flags, active tasks, monitor values and
+  the writer's extras (deadline misses, data ages, ...), one array per quantity indexed by robot (Foxglove
+  paths such as ``/nsb/robots.monitor.V[3]``);
 - ``TOPIC_SWARM`` (JSON): the same quantities summarised over the live robots (counts, min and max);
 - ``TOPIC_OBSTACLES`` (JSON): the obstacle set, at the first tick and whenever it changes;
 - ``TOPIC_LOG`` (``foxglove.Log``, JSON): faults and events;
@@ -86,6 +87,7 @@ _LINE_PX = 2.0
 
 _NUMBERS = {"type": "array", "items": {"type": ["number", "string"]}}
 _FLAGS = {"type": "array", "items": {"type": "boolean"}}
+_VALUES = {"type": "array", "items": {"type": ["number", "boolean", "string"]}}
 _ROBOTS_SCHEMA = {
     "title": "nsb_swarm.RobotStates",
     "type": "object",
@@ -98,10 +100,8 @@ _ROBOTS_SCHEMA = {
         "vy": _NUMBERS,
         "live": _FLAGS,
         "active": {"type": "object", "additionalProperties": _FLAGS},
-        "monitor": {
-            "type": "object",
-            "additionalProperties": {"type": "array", "items": {"type": ["number", "boolean", "string"]}},
-        },
+        "monitor": {"type": "object", "additionalProperties": _VALUES},
+        "extras": {"type": "object", "additionalProperties": _VALUES},
     },
 }
 _SWARM_SCHEMA = {
@@ -202,6 +202,7 @@ def robot_states_message(
     task_names: tuple[str, ...],
     monitor: Mapping[str, np.ndarray],
     live: np.ndarray,
+    extras: Mapping[str, np.ndarray] | None = None,
 ) -> dict:
     """The ``TOPIC_ROBOTS`` message of one tick: one array per quantity, indexed by robot.
 
@@ -214,8 +215,10 @@ def robot_states_message(
         task_names: names of the T task columns.
         monitor: monitor values, each (N,).
         live: (N,) bool.
+        extras: further per-robot values, each (N,) of bool, int or float; the key is left out when
+            there are none.
     """
-    return {
+    message = {
         "tick": int(tick),
         "t": float(t),
         "x": json_values(positions[:, 0]),
@@ -226,6 +229,9 @@ def robot_states_message(
         "active": {name: active[:, j].tolist() for j, name in enumerate(task_names)},
         "monitor": {key: json_values(value) for key, value in monitor.items()},
     }
+    if extras:
+        message["extras"] = {key: json_values(value) for key, value in extras.items()}
+    return message
 
 
 def _summarise(values: np.ndarray) -> int | dict:
@@ -490,6 +496,7 @@ class SwarmPublisher:
         obstacles: np.ndarray | None = None,
         d_o: np.ndarray | None = None,
         radii: np.ndarray | None = None,
+        extras: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         """Publish one tick.
 
@@ -506,6 +513,8 @@ class SwarmPublisher:
             d_o: (K,) safety distances in metres; required with ``obstacles``.
             radii: (K,) body radii in metres; None keeps the radii of the first obstacles and gives
                 any added one a robot's body radius (a departed robot).
+            extras: further per-robot values, each (N,) (e.g. the world's ``deadline_miss`` and
+                ``data_age``); give the same names every tick.
         """
         positions = np.asarray(positions, dtype=np.float64)
         live = np.ones(positions.shape[0], dtype=bool) if live is None else np.asarray(live, dtype=bool)
@@ -517,7 +526,7 @@ class SwarmPublisher:
         now = time.monotonic()
         if now - self._last_publish >= self._min_period_s and self._has_subscribers():
             self._last_publish = now
-            self._publish(tick, t, positions, np.asarray(velocities), active, monitor, live)
+            self._publish(tick, t, positions, np.asarray(velocities), active, monitor, live, extras)
         self._after_write()
 
     def log(self, t: float, text: str, level: str = "info", name: str = "world") -> None:
@@ -572,12 +581,13 @@ class SwarmPublisher:
         active: np.ndarray,
         monitor: Mapping[str, np.ndarray],
         live: np.ndarray,
+        extras: Mapping[str, np.ndarray] | None,
     ) -> None:
         log_time = nanoseconds(t)
         self._announce_obstacles(t, log_time)
         if self._robots.has_sinks():
             message = robot_states_message(
-                tick, t, positions, velocities, active, self._task_names, monitor, live
+                tick, t, positions, velocities, active, self._task_names, monitor, live, extras
             )
             self._robots.log(_json_bytes(message), log_time=log_time)
         if self._swarm.has_sinks():
@@ -752,6 +762,7 @@ class Recording:
         active: (S, N, T) bool, tasks in each robot's stack.
         live: (S, N) bool.
         monitor: the monitor's values, each (S, N).
+        extras: the writer's further per-robot values, each (S, N).
         obstacles: the obstacle sets, in force from their ``tick`` on.
         logs: the log messages, in order.
         protocol_counts: number of protocol messages per key.
@@ -767,6 +778,7 @@ class Recording:
     active: np.ndarray
     live: np.ndarray
     monitor: dict[str, np.ndarray]
+    extras: dict[str, np.ndarray]
     obstacles: list[ObstacleSet]
     logs: list[LogEntry]
     protocol_counts: dict[str, int]
@@ -858,10 +870,14 @@ def _tick_arrays(ticks: list[dict], n: int, task_names: tuple[str, ...]) -> dict
         "velocities": np.stack([_column(ticks, ("vx",), n), _column(ticks, ("vy",), n)], axis=-1),
         "active": np.stack(active, axis=-1) if active else np.zeros((len(ticks), n, 0), dtype=bool),
         "live": _column(ticks, ("live",), n, bool),
-        "monitor": {
-            key: _column(ticks, ("monitor", key), n) for key in (ticks[0]["monitor"] if ticks else ())
-        },
+        **{group: _group(ticks, group, n) for group in ("monitor", "extras")},
     }
+
+
+def _group(ticks: list[dict], group: str, n: int) -> dict[str, np.ndarray]:
+    """The (S, N) arrays of one group of named values (``monitor``, ``extras``); the first tick names them."""
+    names = ticks[0].get(group, {}) if ticks else {}
+    return {name: _column(ticks, (group, name), n) for name in names}
 
 
 def read_recording(path: str | PathLike[str]) -> Recording:
