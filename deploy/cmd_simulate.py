@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 from typing import Any, TextIO
 
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_from_args
@@ -68,6 +69,7 @@ def add_parsers(subparsers: Any) -> None:
 def run_simulate(args: argparse.Namespace) -> int:
     """The ``simulate`` command; returns the exit code (2 for a bad scenario)."""
     from nsb_swarm.world.reference import simulate
+    from nsb_swarm.world.replay import record_run
     from nsb_swarm.world.rundir import write_run
     from nsb_swarm.world.scenario import ScenarioError
 
@@ -78,6 +80,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(f"nsb-swarm simulate: {error}", file=sys.stderr)
         return 2
     metrics = write_run(run, args.out)
+    record_run(run, Path(args.out) / "run.mcap")
     print(simulate_summary(metrics, args.out))
     return 0
 

@@ -79,6 +79,7 @@ def add_parsers(subparsers: Any) -> None:
     world.add_argument("--out", metavar="DIR", help="run directory to write at the end")
     _add_world_timing(world)
     world.add_argument("--progress", action="store_true", help="show tick, live robots, robots arrived")
+    _add_live(world)
     _add_run_arguments(world)
     world.set_defaults(func=run_world_command)
 
@@ -125,7 +126,19 @@ def add_parsers(subparsers: Any) -> None:
     )
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_live(launch)
     launch.set_defaults(func=run_launch_command)
+
+
+def _add_live(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        metavar="PORT",
+        help="serve the running swarm to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765)",
+    )
 
 
 def _add_world_timing(parser: argparse.ArgumentParser) -> None:
@@ -205,7 +218,7 @@ def run_world_command(args: argparse.Namespace) -> int:
         progress=args.progress,
     )
     out = Path(args.out) if args.out else None
-    return run_world(zenoh_config_from_args(args), _keys(args), scenario, options, out)
+    return run_world(zenoh_config_from_args(args), _keys(args), scenario, options, out, args.live)
 
 
 def run_router_command(args: argparse.Namespace) -> int:
@@ -240,6 +253,8 @@ def run_launch_command(args: argparse.Namespace) -> int:
     ]
     if not args.quiet:
         world_args.append("--progress")
+    if args.live is not None:
+        world_args += ["--live", str(args.live)]
     started = time.monotonic()
     with Swarm(run_id=args.run, topology=args.topology, extra=["--lease", str(args.lease)]) as swarm:
         if args.topology == "router":

@@ -8,6 +8,7 @@ launcher runs in its forked children, so a launched swarm and hand-started proce
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -54,13 +55,21 @@ def run_agent(config, keys: Keys, options) -> int:
     return asyncio.run(main())
 
 
-def run_world(config, keys: Keys, scenario, options, out_dir: Path | None, record: bool = True) -> int:
-    """Run the world until the horizon (or a signal), stop the swarm and write the run directory."""
+def run_world(
+    config, keys: Keys, scenario, options, out_dir: Path | None, live_port: int | None = None
+) -> int:
+    """Run the world until the horizon (or a signal), stop the swarm and write the run directory.
+
+    With ``out_dir`` the world records ``out_dir/run.mcap`` as it goes (flushed about every second); with
+    ``live_port`` it serves the run to Foxglove on ``ws://127.0.0.1:<live_port>``.
+    """
     from nsb_swarm.world.node import JoinTimeoutError, WorldNode
 
     async def main() -> int:
-        with _open_transport(config, options.mode) as transport:
-            node = WorldNode(transport, keys, scenario, options)
+        with contextlib.ExitStack() as stack:
+            sinks = _sinks(stack, scenario, out_dir, live_port)
+            transport = stack.enter_context(_open_transport(config, options.mode))
+            node = WorldNode(transport, keys, scenario, options, sinks=sinks)
             _on_signals(asyncio.get_running_loop(), node.request_stop)
             try:
                 result = await node.run()
@@ -72,6 +81,24 @@ def run_world(config, keys: Keys, scenario, options, out_dir: Path | None, recor
         return EXIT_OK
 
     return asyncio.run(main())
+
+
+def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_port: int | None) -> list:
+    """The recorder and the live view the world feeds, closed by ``stack`` on every path out."""
+    sinks = []
+    if out_dir is not None:
+        from nsb_swarm.world.recording import RunRecorder
+
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        recorder = RunRecorder(Path(out_dir) / "run.mcap", scenario.to_dict(), scenario.params.stack)
+        sinks.append(stack.enter_context(recorder))
+    if live_port is not None:
+        from nsb_swarm.world.live import LiveView
+
+        view = LiveView(scenario.to_dict(), scenario.params.stack, port=live_port)
+        print(f"world: live view on {view.url} (open it in Foxglove)", file=sys.stderr, flush=True)
+        sinks.append(stack.enter_context(view))
+    return sinks
 
 
 def write_world_result(result, out_dir: Path) -> dict:

@@ -38,7 +38,7 @@ from nsb_swarm.protocol.messages import (
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
 from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
-from nsb_swarm.world.scenario import Scenario, interaction_reach
+from nsb_swarm.world.scenario import Scenario, interaction_reach, sensed_obstacles
 
 _LOG = logging.getLogger("nsb_swarm.world")
 
@@ -124,12 +124,14 @@ class WorldNode:
         keys: Keys,
         scenario: Scenario,
         options: WorldOptions,
-        recorder=None,
+        sinks: tuple = (),
     ) -> None:
         """Bind the world to a transport (owned and closed by the caller), the run's keys and a scenario.
 
         Args:
-            recorder: optional object with ``write_tick(...)`` and ``log(...)`` (world.recording).
+            sinks: objects with ``write_tick(...)``, ``log(...)`` and ``write_protocol(...)`` that
+                receive every tick, event and protocol message (world.recording.RunRecorder, the live
+                view of world.live); ``write_protocol`` is optional.
         """
         if options.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {options.mode!r}")
@@ -137,7 +139,9 @@ class WorldNode:
         self.keys = keys
         self.scenario = scenario
         self.options = options
-        self.recorder = recorder
+        self.sinks = tuple(sinks)
+        self.protocol_sinks = tuple(s for s in self.sinks if hasattr(s, "write_protocol"))
+        self.bodies_recorded = -1
         self.n = scenario.n_robots
         self.members = Membership(self.n)
         streams = ("tick", "state", "command", "control", "telemetry")
@@ -199,6 +203,7 @@ class WorldNode:
         if isinstance(item, LivelinessEvent):
             self._membership(item)
             return
+        self._record_protocol(item.key, item.payload)
         if item.key.endswith("/telemetry"):
             self._telemetry(item)
             return
@@ -249,14 +254,15 @@ class WorldNode:
 
     # --- the tick --------------------------------------------------------------------------------------
 
-    def _obstacles(self) -> tuple[np.ndarray, np.ndarray]:
-        """Obstacle centres and safety distances now: the scenario's plus departed robots' bodies."""
-        centres, d_o = self.scenario.obstacle_centres, self.scenario.d_o
+    def _obstacles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Obstacle centres, safety distances and radii now: the scenario's plus departed robots' bodies
+        (a body's radius is half the contact distance; its safety margin the obstacles' margin)."""
+        sc = self.scenario
         if not self.bodies:
-            return centres, d_o
+            return sc.obstacle_centres, sc.d_o, sc.obstacle_radii
         bodies = np.array([self.bodies[j] for j in sorted(self.bodies)])
-        body_d_o = np.full(len(bodies), self.scenario.contact_distance / 2 + self.scenario.safety_margin)
-        return np.concatenate([centres, bodies]), np.concatenate([d_o, body_d_o])
+        radii = np.concatenate([sc.obstacle_radii, np.full(len(bodies), sc.contact_distance / 2)])
+        return np.concatenate([sc.obstacle_centres, bodies]), radii + sc.safety_margin, radii
 
     def _announce(self) -> None:
         """Tick k with its live mask, then each live robot's sensed state."""
@@ -265,8 +271,8 @@ class WorldNode:
         live = self.members.live.copy()
         self._put(self.keys.tick, Tick(tick=self.tick, t=t, live=live, stamp=time.time()), "tick")
         positions = self.builder.positions
-        centres, d_o = self._obstacles()
-        sensed = _sensed(positions, centres, d_o - self.scenario.safety_margin, self.scenario.sensing_range)
+        centres, d_o, radii = self._obstacles()
+        sensed = sensed_obstacles(positions, centres, radii, self.scenario.sensing_range)
         neighbours = interaction_neighbours(positions, live, self.reach)
         for i in np.flatnonzero(live):
             state = SensedState(
@@ -282,8 +288,14 @@ class WorldNode:
             self._put(self.keys.state(int(i)), state, "state")
 
     def _put(self, key: str, message, stream: str) -> None:
-        self.transport.put(key, encode(message), stream)
+        payload = encode(message)
+        self.transport.put(key, payload, stream)
         self.stats[stream].sent += 1
+        self._record_protocol(key, payload)
+
+    def _record_protocol(self, key: str, payload: bytes) -> None:
+        for sink in self.protocol_sinks:
+            sink.write_protocol(key, payload, self.tick * self.scenario.dt)
 
     def _waiting_for(self) -> np.ndarray:
         """Live robots whose command for the current tick has not come."""
@@ -317,11 +329,19 @@ class WorldNode:
         extras = {"live": live, "deadline_miss": live & ~applied, "data_age": age, "neighbours_heard": heard}
         positions_before = self.builder.positions
         self.builder.add_step(u, active, monitor, extras)
-        if self.recorder is not None:
-            self.recorder.write_tick(
-                self.tick, self.tick * self.scenario.dt, positions_before, u, active, monitor, live=live
-            )
+        self._record(positions_before, u, active, monitor, live, extras)
         self.tick += 1
+
+    def _record(self, positions, u, active, monitor, live, extras) -> None:
+        """Hand the step to every sink; the obstacle set only when departures changed it."""
+        geometry = {}
+        if len(self.bodies) != self.bodies_recorded:
+            centres, d_o, radii = self._obstacles()
+            geometry = {"obstacles": centres, "d_o": d_o, "radii": radii}
+            self.bodies_recorded = len(self.bodies)
+        t = self.tick * self.scenario.dt
+        for sink in self.sinks:
+            sink.write_tick(self.tick, t, positions, u, active, monitor, live=live, extras=extras, **geometry)
 
     async def _lockstep(self) -> None:
         loop = asyncio.get_running_loop()
@@ -362,8 +382,8 @@ class WorldNode:
 
     def _log(self, text: str) -> None:
         _LOG.info(text)
-        if self.recorder is not None:
-            self.recorder.log(self.tick * self.scenario.dt, text)
+        for sink in self.sinks:
+            sink.log(self.tick * self.scenario.dt, text)
 
     def _progress(self, final: bool = False) -> None:
         if not self.options.progress:
@@ -399,13 +419,3 @@ def _robot_of(keys: Keys, key: str) -> int:
         return keys.robot_id(key)
     except ValueError:
         return -1
-
-
-def _sensed(
-    positions: np.ndarray, centres: np.ndarray, radii: np.ndarray, sensing_range: float
-) -> np.ndarray:
-    """(N, K) True where an obstacle's surface is within ``sensing_range`` of the robot."""
-    if len(centres) == 0 or np.isinf(sensing_range):
-        return np.ones((len(positions), len(centres)), dtype=bool)
-    gaps = np.linalg.norm(positions[:, None, :] - centres[None], axis=-1) - radii
-    return gaps <= sensing_range

@@ -177,10 +177,7 @@ class Scenario:
         Returns:
             (N, K) bool, True where the obstacle's surface is within the sensing range of the robot.
         """
-        gaps = (
-            np.linalg.norm(positions[:, None, :] - self.obstacle_centres[None], axis=-1) - self.obstacle_radii
-        )
-        return gaps <= self.sensing_range
+        return sensed_obstacles(positions, self.obstacle_centres, self.obstacle_radii, self.sensing_range)
 
     def to_dict(self) -> dict[str, Any]:
         """A plain dict (str, int, float, bool, None, lists, dicts) that ``from_dict`` rebuilds exactly.
@@ -863,3 +860,13 @@ def interaction_reach(scenario: Scenario) -> float:
             f"the collision distance d_c = {scenario.params.d_c} m exceeds mu's support {support} m"
         )
     return support + 1.0
+
+
+def sensed_obstacles(
+    positions: np.ndarray, centres: np.ndarray, radii: np.ndarray, sensing_range: float
+) -> np.ndarray:
+    """(N, K) bool: True where obstacle k's surface is within ``sensing_range`` (m) of robot n."""
+    if math.isinf(sensing_range):
+        return np.ones((len(positions), len(centres)), dtype=bool)
+    gaps = np.linalg.norm(positions[:, None, :] - centres[None], axis=-1) - radii
+    return gaps <= sensing_range
