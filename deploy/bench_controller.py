@@ -3,11 +3,11 @@
 The batch (``swarm_velocities``, what the reference simulator calls) and a Python loop of
 ``robot_velocity`` (what N robot processes do between them) run on the same random scenario of the
 paper (500 x 500 arena, paper preset, full pairwise swarm term, a few obstacles), with an Euler step
-between controller calls so every step sees a new configuration. Both run on one core: the process is
-pinned to a single CPU and BLAS thread pools are limited to one (the controller makes no BLAS call,
-but nothing else should compete either). Rates are given per processor second of this process, which
-other processes on a busy machine barely distort, and per wall-clock second; on an idle machine the two
-agree. The first step of both is compared bit for bit.
+between controller calls so every step sees a new configuration. Both run on one core: the timing
+thread is pinned to a single CPU, and BLAS thread limits are set although the controller makes no BLAS
+call. Rates are given per processor second of this process, which other processes on a busy machine
+barely distort, and per wall-clock second; on an idle machine the two agree. The first step of both is
+compared bit for bit.
 """
 
 from __future__ import annotations
@@ -153,9 +153,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def single_core() -> dict[str, object]:
-    """Pin the process to one CPU and cap BLAS threads at one; returns what was done."""
+    """Pin the timing thread to one CPU and cap BLAS threads at one; returns what was done.
+
+    The controller makes no BLAS call, so the thread limits matter only to pools started from here on
+    (numpy's own pool may already be up); the pinning is what keeps the measurement on one core.
+    """
     for name in THREAD_VARIABLES:
-        os.environ[name] = "1"  # effective for thread pools started after this point
+        os.environ[name] = "1"
     pinned = None
     if hasattr(os, "sched_setaffinity"):
         pinned = min(os.sched_getaffinity(0))

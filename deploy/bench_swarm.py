@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import queue
 import struct
 import sys
@@ -25,29 +24,23 @@ import numpy as np
 from nsb_swarm.deploy.launch import Swarm, new_run_id
 
 DEFAULT_SIZES = (21, 41, 100)
+HELP = "lockstep ticks per second of the distributed swarm against a raw Zenoh baseline"
+DESCRIPTION = (
+    "Launch real swarms (one world and N robot processes on loopback) and, in the same run, a raw Zenoh "
+    "baseline that moves the same messages per tick between the same number of processes with no "
+    "control logic; print ticks per second, the ratio, join time, CPU and memory per robot process and "
+    "messages per tick, and write them to JSON."
+)
 _TICK = struct.Struct("<q")
 
 
 def describe_machine() -> dict[str, Any]:
-    """CPU model, core count and the versions that matter for these figures."""
+    """The controller benchmark's machine description plus the Zenoh version."""
     import zenoh
 
-    model = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "zenoh": getattr(zenoh, "__version__", "unknown"),
-        "platform": platform.platform(),
-    }
+    from nsb_swarm.deploy.bench_controller import machine
+
+    return {**machine(), "zenoh": getattr(zenoh, "__version__", "unknown")}
 
 
 # --- the raw baseline ---------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ from typing import Any
 
 BENCHES: dict[str, str] = {
     "controller": "nsb_swarm.deploy.bench_controller",
+    "swarm": "nsb_swarm.deploy.bench_swarm",
 }
 """Benchmark name -> module. Each module defines ``HELP`` (one line), ``DESCRIPTION``,
 ``add_arguments(parser)`` and ``run(args) -> int``, and keeps heavy imports (zenoh, matplotlib) inside
