@@ -32,6 +32,12 @@ DESCRIPTION = (
     "messages per tick, and write them to JSON."
 )
 _TICK = struct.Struct("<q")
+COMPACT_MU = (
+    ("controller.mu.centres", [-20.0, -10.0, -5.0, 0.0, 40.0, 80.0]),
+    ("controller.mu.outputs", [-4.0, -1.5, -0.5, 0.0, 0.4, 0.0]),
+)
+"""The default rule base cut off at sigma* + 80 m = 100 m: robots further apart do not interact, so each
+robot hears only its neighbourhood (the key-expression neighbourhood is exact, not an approximation)."""
 
 
 def describe_machine() -> dict[str, Any]:
@@ -233,6 +239,7 @@ def message_sizes(n: int) -> dict[str, int]:
         obstacles=np.ones((k, 2)),
         d_o=np.ones(k),
         goal=np.ones(2),
+        neighbours=np.arange(2, n),
     )
     command = Command(
         robot_id=1,
@@ -245,6 +252,8 @@ def message_sizes(n: int) -> dict[str, int]:
         stalled=False,
         neighbours_heard=n - 1,
         max_age=0.0,
+        saturated=False,
+        sigma_o=-1.0,
         stamp=time.time(),
     )
     return {
@@ -294,17 +303,21 @@ def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", sett
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
         _watch(swarm, world, sampler, timeout_s=900)
         network = json.loads((Path(out) / "world.json").read_text())
-    per_tick = network["streams"]
+    poses_heard = sum(robot["pose.received"] for robot in network["robots"].values()) / ticks
+    stamps = network["tick_wall_s"]
     return {
-        "ticks_per_s": _steady_rate(network["tick_wall_s"], warmup),
+        "ticks_per_s": _steady_rate(stamps, warmup),
         "join_s": network["join_s"],
+        "ready_s": network["join_s"] + (stamps[1] - stamps[0] if len(stamps) > 1 else float("nan")),
         "deadline_misses": network["deadline_misses"],
         "agents": _per_agent(sampler, "robot", ticks),
         "messages_per_tick": {
             "sent": n + 1 + n + n,  # tick + states + poses + commands
-            "delivered": n + n + n * n + n,  # tick to N, N states, N poses to N subscribers, N commands
+            # tick to N, N states, the poses the robots heard (N (N-1) when all hear all), N commands
+            "delivered": n + n + poses_heard + n,
+            "poses_heard": poses_heard,
         },
-        "world_streams": per_tick,
+        "world_streams": network["streams"],
     }
 
 
@@ -318,8 +331,12 @@ def run(args) -> int:
         row["raw"] = bench_raw(n, ticks, args.warmup)
         row["swarm"] = bench_lockstep(n, ticks, args.warmup, args.topology)
         row["ratio"] = row["swarm"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
-        results["sizes"][str(n)] = row
         print(_row(n, row), flush=True)
+        if args.compact:
+            row["compact"] = bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
+            row["compact_ratio"] = row["compact"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+            print(_compact_row(n, row), flush=True)
+        results["sizes"][str(n)] = row
     Path(args.out).write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")
     return 0
@@ -333,6 +350,16 @@ def _row(n: int, row: dict) -> str:
         f"agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} ms/tick  "
         f"RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
         f"deliveries/tick {s['messages_per_tick']['delivered']}"
+    )
+
+
+def _compact_row(n: int, row: dict) -> str:
+    c, s = row["compact"], row["swarm"]
+    speedup = c["ticks_per_s"] / s["ticks_per_s"]
+    return (
+        f"N={n:4d}  compact-support mu: {c['ticks_per_s']:7.1f} ticks/s (x{speedup:.2f} vs all-to-all, "
+        f"{row['compact_ratio']:.2f} of raw)  poses heard/tick "
+        f"{c['messages_per_tick']['poses_heard']:.0f} vs {s['messages_per_tick']['poses_heard']:.0f}"
     )
 
 
@@ -359,6 +386,12 @@ def add_arguments(parser) -> None:
         choices=("peer", "router"),
         default="peer",
         help="topology of the swarm runs (the baseline is always peer; default peer)",
+    )
+    parser.add_argument(
+        "--no-compact",
+        dest="compact",
+        action="store_false",
+        help="skip the runs with a compact-support mu (neighbourhoods by key expression)",
     )
     parser.add_argument(
         "--out",
