@@ -202,3 +202,26 @@ def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path
     heard = sum(counters["pose.received"] for counters in world["robots"].values())
     all_to_all = 300 * 21 * 20
     assert heard < 0.8 * all_to_all, heard
+
+
+@pytest.mark.timeout(240)
+def test_recording_of_a_sigkilled_world_holds_every_tick_up_to_the_last_flush(tmp_path):
+    """run.mcap is readable after the world dies mid-run, and what it holds is the reference's run."""
+    from nsb_swarm.world.recording import read_recording
+
+    settings = [*SMALL, "run.horizon=60.0"]
+    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(4.0)
+        os.kill(manifest["pids"]["world"], signal.SIGKILL)
+        code, err = finish(proc, 120)
+    assert code != 0  # the world did not finish its run
+    assert "world" in err and "SIGKILL" in err
+    rec = read_recording(tmp_path / "run.mcap")
+    assert not rec.complete
+    ticks = len(rec.ticks)
+    assert ticks >= 5, ticks
+    assert np.array_equal(rec.ticks, np.arange(ticks))
+    reference = reference_positions("a", _overrides(settings))
+    assert rec.positions.shape == (ticks, 9, 2)
+    assert np.array_equal(rec.positions, reference[:ticks])
