@@ -76,10 +76,8 @@ def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results
             session.declare_subscriber(
                 f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
             )
-            joined = set()
-            session.liveliness().declare_subscriber(
-                f"raw/{run}/ready/*", lambda s: joined.add(str(s.key_expr)), history=True
-            )
+            joined: set[str] = set()
+            session.liveliness().declare_subscriber(f"raw/{run}/ready/*", _membership(joined), history=True)
             tick_pub = _block_publisher(session, f"raw/{run}/tick")
             states = [_block_publisher(session, f"raw/{run}/robot/{i}/state") for i in range(n)]
             start = time.monotonic()
@@ -99,12 +97,33 @@ def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results
                     if _TICK.unpack_from(inbox.get(timeout=30.0))[0] == k:
                         got += 1
             stamps.append(time.monotonic())
-            session.put(f"raw/{run}/stop", b"")
+            _stop_all(session, f"raw/{run}/stop", joined)
             results.put({"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps]})
             results.close()
             results.join_thread()  # the queue's feeder thread must flush before os._exit
     finally:
         os._exit(0)
+
+
+def _membership(members: set[str]):
+    """A liveliness callback that keeps ``members`` equal to the set of live tokens."""
+    import zenoh
+
+    def on_sample(sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            members.add(str(sample.key_expr))
+        else:
+            members.discard(str(sample.key_expr))
+
+    return on_sample
+
+
+def _stop_all(session, key: str, members: set[str], timeout_s: float = 5.0) -> None:
+    """Say stop until every member's token is gone (a put just before a peer closes can be lost)."""
+    deadline = time.monotonic() + timeout_s
+    while members and time.monotonic() < deadline:
+        session.put(key, b"")
+        time.sleep(0.1)
 
 
 def _raw_agent(endpoint: str, run: str, i: int, n: int, sizes: dict) -> None:
@@ -128,11 +147,11 @@ def _raw_agent(endpoint: str, run: str, i: int, n: int, sizes: dict) -> None:
             session.liveliness().declare_subscriber(
                 f"raw/{run}/alive/*", lambda s: seen.add(str(s.key_expr)), history=True
             )
-            session.liveliness().declare_token(f"raw/{run}/alive/{i}")
+            tokens = [session.liveliness().declare_token(f"raw/{run}/alive/{i}")]  # held until exit
             deadline = time.monotonic() + 60.0
             while len(seen) < n and time.monotonic() < deadline:
                 time.sleep(0.01)
-            session.liveliness().declare_token(f"raw/{run}/ready/{i}")
+            tokens.append(session.liveliness().declare_token(f"raw/{run}/ready/{i}"))
             pose_pad = b"\0" * max(sizes["pose"] - _TICK.size - 8, 0)
             command_pad = b"\0" * max(sizes["command"] - _TICK.size, 0)
             heard: dict[int, int] = {}
@@ -303,7 +322,8 @@ def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", sett
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
         _watch(swarm, world, sampler, timeout_s=900)
         network = json.loads((Path(out) / "world.json").read_text())
-    poses_heard = sum(robot["pose.received"] for robot in network["robots"].values()) / ticks
+    reports = [robot["pose.received"] for robot in network["robots"].values()]
+    poses_heard = float(np.mean(reports)) * n / ticks if reports else float("nan")
     stamps = network["tick_wall_s"]
     return {
         "ticks_per_s": _steady_rate(stamps, warmup),

@@ -1,0 +1,48 @@
+"""The benchmarks run end to end and write their figures (they are measured, never asserted on)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def _bench(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "nsb_swarm.deploy.cli", "bench", *args], check=True, timeout=170)
+
+
+@pytest.mark.timeout(180)
+def test_bench_controller_writes_its_figures(tmp_path):
+    out = tmp_path / "controller.json"
+    _bench(
+        "controller",
+        "--sizes",
+        "5",
+        "12",
+        "--batch-seconds",
+        "0.2",
+        "--loop-seconds",
+        "0.2",
+        "--out",
+        str(out),
+    )
+    data = json.loads(out.read_text())
+    assert data["machine"]["cores"] >= 1
+    assert [r["robots"] for r in data["results"]] == [5, 12]
+    assert all(r["identical"] for r in data["results"])
+
+
+@pytest.mark.network
+@pytest.mark.timeout(180)
+def test_bench_swarm_writes_its_figures(tmp_path):
+    out = tmp_path / "swarm.json"
+    _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--out", str(out))
+    row = json.loads(out.read_text())["sizes"]["3"]
+    for run in ("raw", "swarm", "compact"):
+        assert row[run]["ticks_per_s"] > 0
+        assert row[run]["agents"]["rss_mb_mean"] > 0
+    assert row["swarm"]["deadline_misses"] == 0
+    assert row["swarm"]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
+    assert row["ratio"] > 0
