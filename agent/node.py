@@ -12,6 +12,18 @@ Realtime: the command is computed as soon as a sensed state arrives, with the la
 Neighbours are heard by key expression: the swarm-wide ``robot/*/pose`` when every robot interacts with
 every other, or one ``robot/{j}/pose`` subscription per listed neighbour when the interaction function
 has compact support smaller than the arena (then far-apart robots exchange nothing).
+
+Recovery: a state repeated for a tick already answered means the world did not get the command, which
+is sent again; a listed neighbour whose liveliness token this robot saw go (a crash, a partition) is not
+waited for: its freshest pose is used, and its age recorded. When the world's token goes the robot keeps
+its state and waits; when a world token comes back it starts over from whatever tick that world sends
+(a restarted world resumes from its last recorded tick, which may be earlier than the robot's). A state
+or pose whose time is not its tick's (damage that still decodes) is refused as invalid (``on_the_clock``).
+
+Faults (``RobotFaults``): message faults are switched on the node's ``FaultyTransport`` by tick (those of
+tick k+1 as soon as the command of tick k is sent, so that in lockstep every robot has switched before
+any message of tick k+1 exists), and sensing and actuation faults (``Alterations``) wrap the control
+law, by the tick of the state being processed. The control law itself is never touched.
 """
 
 from __future__ import annotations
@@ -20,12 +32,15 @@ import asyncio
 import logging
 import math
 import time
+from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from nsb_swarm.agent.controller import ControlOutput, robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
+from nsb_swarm.protocol.faults import FaultSpec, FaultyTransport, ScheduledFault, ScheduledFaults, is_active
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.messages import (
     Command,
@@ -43,6 +58,13 @@ from nsb_swarm.world.scenario import Scenario, interaction_reach
 _LOG = logging.getLogger("nsb_swarm.agent")
 
 MODES = ("lockstep", "realtime")
+
+ALTERATIONS = ("pose_noise", "stuck_velocity", "bias_velocity", "lie")
+"""The sensing and actuation faults a robot's process applies around its control law (``Alterations``)."""
+
+SENSING_STREAM = 1
+"""Robot i's sensing noise draws from ``numpy.random.default_rng([seed, i, SENSING_STREAM])``, apart from
+its fault layer's ``default_rng([seed, i])``."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +88,97 @@ class AgentOptions:
     retransmit_s: float = 0.1
     startup_timeout_s: float = 30.0
     world_timeout_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class RobotFaults:
+    """The faults one robot's process applies (``deploy.schedule.robot_events`` picks them).
+
+    Attributes:
+        events: message faults (``params`` a ``FaultSpec``; the node's transport must then be a
+            ``FaultyTransport``) and faults named in ``ALTERATIONS``.
+        seed: the run's fault seed (see ``SENSING_STREAM``).
+    """
+
+    events: tuple[ScheduledFault, ...] = ()
+    seed: int = 0
+
+    @property
+    def message(self) -> list[ScheduledFault]:
+        """The message faults, switched on the node's ``FaultyTransport``."""
+        return [event for event in self.events if isinstance(event.params, FaultSpec)]
+
+    @property
+    def sensing(self) -> list[ScheduledFault]:
+        """The sensing and actuation faults (``Alterations``)."""
+        return [event for event in self.events if not isinstance(event.params, FaultSpec)]
+
+
+class Alterations:
+    """The sensing and actuation faults of one robot, in force by tick, around its control law.
+
+    - ``pose_noise`` {sigma_m}: the position the robot believes (controls on and publishes) is the true
+      one plus zero-mean Gaussian noise of sigma_m metres per axis, drawn afresh every tick;
+    - ``lie`` {offset}: the pose it publishes (and serves) is its belief shifted by offset, metres;
+    - ``stuck_velocity`` {velocity}: the command it sends is this velocity, m/s;
+    - ``bias_velocity`` {bias}: the command it sends is the computed one plus bias, m/s.
+
+    Several in force at once apply in schedule order. ``counts`` says how many values each altered.
+    """
+
+    def __init__(self, events: Sequence[ScheduledFault], dt: float, rng: np.random.Generator) -> None:
+        """Hold ``events`` (faults of ``ALTERATIONS``) for a run of step ``dt`` seconds.
+
+        Raises:
+            ValueError: an event that is not one of ``ALTERATIONS``.
+        """
+        unknown = [event.fault for event in events if event.fault not in ALTERATIONS]
+        if unknown:
+            raise ValueError(f"not sensing or actuation faults: {unknown}")
+        self.events = tuple(events)
+        self.dt = dt
+        self.rng = rng
+        self.active: list[ScheduledFault] = []
+        self.counts: Counter[str] = Counter()
+
+    def advance(self, tick: int) -> None:
+        """Put in force the faults whose window holds ``tick``."""
+        self.active = [event for event in self.events if is_active(event, tick, self.dt)]
+
+    def believed(self, position: np.ndarray) -> np.ndarray:
+        """The robot's own position as it believes it this tick (m); draws the noise, so once a tick."""
+        for event in self._apply("pose_noise"):
+            position = position + self.rng.normal(0.0, event.params.sigma_m, 2)
+        return position
+
+    def published(self, belief: np.ndarray) -> np.ndarray:
+        """The position the robot tells its neighbours, m."""
+        for event in self._apply("lie"):
+            belief = belief + np.asarray(event.params.offset)
+        return belief
+
+    def commanded(self, velocity: np.ndarray) -> np.ndarray:
+        """The velocity the robot sends for the one its controller computed, m/s."""
+        for event in self.active:
+            if event.fault == "stuck_velocity":
+                velocity = np.asarray(event.params.velocity, dtype=float)
+            elif event.fault == "bias_velocity":
+                velocity = velocity + np.asarray(event.params.bias)
+            else:
+                continue
+            self.counts[event.fault_id] += 1
+        return velocity
+
+    def counters(self) -> dict[str, float]:
+        """``fault.<id>.altered`` -> how many values each fault altered, for telemetry."""
+        return {f"fault.{fault_id}.altered": float(n) for fault_id, n in sorted(self.counts.items())}
+
+    def _apply(self, fault: str) -> list[ScheduledFault]:
+        """The events of ``fault`` in force, each counted as altering one more value."""
+        found = [event for event in self.active if event.fault == fault]
+        for event in found:
+            self.counts[event.fault_id] += 1
+        return found
 
 
 class NeighbourTable:
@@ -92,6 +205,20 @@ class NeighbourTable:
         return expected[self.ticks[expected] < tick]
 
 
+CLOCK_CHECK = "clock"
+"""``StreamStats.invalid_by_kind`` class of a state or pose whose time is not its tick's."""
+
+
+def on_the_clock(tick: int, t: float, dt: float) -> bool:
+    """Whether simulated time ``t`` is tick ``tick``'s, k dt, within half a step ``dt`` (all seconds).
+
+    A byte damaged in transit may still decode; in the tick it would make a state or pose from the far
+    future, which would then shadow every genuine one. Tick and time are sent side by side, so such damage
+    shows here.
+    """
+    return abs(t - tick * dt) < dt / 2
+
+
 def max_age(table: NeighbourTable, used: np.ndarray, state: SensedState, in_ticks: bool) -> float:
     """Age of the oldest neighbour pose used: ticks (lockstep) or simulated seconds (realtime)."""
     if not used.size:
@@ -100,13 +227,16 @@ def max_age(table: NeighbourTable, used: np.ndarray, state: SensedState, in_tick
     return max(float(np.max(ages)), 0.0)
 
 
-def command_from(i: int, state: SensedState, out: ControlOutput, used: int, age: float) -> Command:
-    """The command message of robot ``i`` for ``state``'s tick from the controller's output."""
+def command_from(
+    i: int, state: SensedState, out: ControlOutput, used: int, age: float, velocity: np.ndarray
+) -> Command:
+    """The command message of robot ``i`` for ``state``'s tick: ``velocity`` (m/s) to apply, and the
+    controller's output it came from."""
     sigma_o = float(out.sigma_o[0])
     return Command(
         robot_id=i,
         tick=state.tick,
-        velocity=out.u[0],
+        velocity=velocity,
         active=out.active[0],
         V=float(out.V[0]),
         independence=float(out.independence[0]),
@@ -144,23 +274,48 @@ class PoseSubscriptions:
 
 
 class RobotNode:
-    """One robot on the network; ``await run()`` until the world stops the swarm or the node is stopped."""
+    """One robot on the network; ``await run()`` until the world stops the swarm or the node is stopped.
 
-    def __init__(self, transport: Transport, keys: Keys, options: AgentOptions) -> None:
-        """Bind the node to a transport (which the caller owns and closes) and to the run's keys."""
+    Attributes:
+        stats: per-stream counters (state, pose, control, command).
+        counts: the node's own counters: ``pose_deadline_misses`` (ticks computed without every
+            reachable neighbour's pose), ``commands_resent`` (a repeated state answered again),
+            ``world_returns`` (a world came back and the robot started over).
+        belief: the robot's own position as this tick's command uses it, m (``Alterations.believed``).
+        told: the position this tick's pose tells the swarm, m (``Alterations.published``).
+    """
+
+    def __init__(
+        self, transport: Transport, keys: Keys, options: AgentOptions, faults: RobotFaults = RobotFaults()
+    ) -> None:
+        """Bind the node to a transport (which the caller owns and closes) and to the run's keys.
+
+        Raises:
+            ValueError: unknown mode, or a fault that is neither a message fault nor in ``ALTERATIONS``.
+            TypeError: message faults without a ``FaultyTransport`` to apply them.
+        """
         if options.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {options.mode!r}")
+        if faults.message and not isinstance(transport, FaultyTransport):
+            raise TypeError("message faults need the node's transport to be a FaultyTransport")
         self.transport = transport
         self.keys = keys
         self.options = options
         self.i = options.robot_id
+        self.faults = faults
         self.stats = {name: StreamStats(name) for name in ("state", "pose", "control", "command")}
+        self.counts: Counter[str] = Counter()
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.stopping = asyncio.Event()
         self.stop_reason = ""
         self.world_gone_since: float | None = None
         self.state: SensedState | None = None
+        self.done = -1
+        self.epoch = 0
         self.last_pose: bytes | None = None
+        self.last_command: bytes | None = None
+        self.belief: np.ndarray | None = None
+        self.told: np.ndarray | None = None
 
     def stop(self, reason: str) -> None:
         """Ask the node to finish (from a signal handler, say)."""
@@ -173,12 +328,15 @@ class RobotNode:
         self.scenario = await self._fetch_scenario()
         self.n = self.scenario.n_robots
         self.table = NeighbourTable(self.n)
+        self.unreachable = np.zeros(self.n, dtype=bool)
+        self._arm_faults(self.scenario.dt)
         per_neighbour = math.isfinite(interaction_reach(self.scenario))
         self.poses = PoseSubscriptions(self.transport, self.keys, self.events.push, per_neighbour)
         for keyexpr in (self.keys.state(self.i), self.keys.control):
             self.transport.subscribe_callback(keyexpr, self.events.push)
         self.transport.serve(self.keys.pose(self.i), lambda: self.last_pose)
-        self.transport.liveliness_callback(self.keys.world_alive, self.events.push)
+        for keyexpr in (self.keys.world_alive, self.keys.robots_alive):
+            self.transport.liveliness_callback(keyexpr, self.events.push)
         # The token comes last: when the world sees it, this robot already listens to its state.
         self.transport.declare_token(self.keys.alive(self.i))
         try:
@@ -188,6 +346,13 @@ class RobotNode:
         finally:
             self._report_counters()
         return self.stop_reason or "inbox closed"
+
+    def _arm_faults(self, dt: float) -> None:
+        """Bind the faults to the run's step ``dt`` (s), now that the scenario is known."""
+        message = self.faults.message
+        self.scheduled = ScheduledFaults(self.transport, message, dt) if message else None
+        rng = np.random.default_rng([self.faults.seed, self.i, SENSING_STREAM])
+        self.alterations = Alterations(self.faults.sensing, dt, rng)
 
     async def _fetch_scenario(self) -> Scenario:
         loop = asyncio.get_running_loop()
@@ -203,50 +368,103 @@ class RobotNode:
             f"robot {self.i}: no scenario on {self.keys.scenario} within {self.options.startup_timeout_s} s"
         )
 
-    def _report_counters(self) -> None:
-        """Publish this robot's per-stream counters (sent, received, invalid, dropped) as telemetry."""
+    def telemetry_fields(self) -> dict[str, float]:
+        """Every counter of this robot by name: ``<stream>.<counter>`` (sent, received, invalid, dropped),
+        ``node.<count>`` (see ``counts``) and the faults' ``fault.<id>...`` counters."""
         fields = {
             f"{name}.{counter}": float(value)
             for name, stats in self.stats.items()
             for counter, value in stats.as_dict().items()
         }
-        self.transport.put(self.keys.telemetry(self.i), encode(Telemetry(self.i, fields)), "telemetry")
+        fields.update({f"node.{name}": float(value) for name, value in sorted(self.counts.items())})
+        if self.scheduled is not None:
+            fields.update(self.scheduled.counters())
+        fields.update(self.alterations.counters())
+        return fields
+
+    def _report_counters(self) -> None:
+        """Publish this robot's counters (``telemetry_fields``) as telemetry."""
+        telemetry = Telemetry(self.i, self.telemetry_fields())
+        self.transport.put(self.keys.telemetry(self.i), encode(telemetry), "telemetry")
 
     # --- receiving -------------------------------------------------------------------------------------
 
     def _handle(self, item: Sample | LivelinessEvent) -> None:
         """Fold one event into the node's state; invalid payloads are counted and dropped."""
         if isinstance(item, LivelinessEvent):
-            self.world_gone_since = None if item.alive else time.monotonic()
+            self._token(item)
         elif item.key == self.keys.control:
             control = self.stats["control"].decode_or_count(item.payload, Control, key=item.key)
             if control is not None and control.kind == "stop":
                 self.stop(f"stopped by the world: {control.reason}")
         elif item.key == self.keys.state(self.i):
-            state = self.stats["state"].decode_or_count(
-                item.payload, SensedState, self.n, key=item.key, robot_id=self.i
-            )
-            if state is not None and (self.state is None or state.tick > self.state.tick):
-                self.state = state
-            elif state is not None:
-                self.stats["state"].dropped += 1
+            self._handle_state(item)
         else:
             self._handle_pose(item)
+
+    def _token(self, event: LivelinessEvent) -> None:
+        """The world's token (gone: wait for it; back: start over) or a robot's (gone: do not wait for it)."""
+        if event.key != self.keys.world_alive:
+            robot = _robot_of(self.keys, event.key)
+            if 0 <= robot < self.n:
+                self.unreachable[robot] = not event.alive
+        elif not event.alive:
+            self.world_gone_since = time.monotonic()
+        elif self.world_gone_since is not None:
+            self.world_gone_since = None
+            self._rewind()
+
+    def _rewind(self) -> None:
+        """Forget the ticks of the world that went: the new one may resume from an earlier tick."""
+        self.state = None
+        self.done = -1
+        self.epoch += 1
+        self.table = NeighbourTable(self.n)
+        self.last_command = None
+        self.counts["world_returns"] += 1
+
+    def _decode_timed(self, stream: str, item: Sample, cls: type, robot_id: int):
+        """Decode a state or pose, refusing (as invalid) one whose time is not its tick's."""
+        stats = self.stats[stream]
+        message = stats.decode_or_count(item.payload, cls, self.n, key=item.key, robot_id=robot_id)
+        if message is None or on_the_clock(message.tick, message.t, self.scenario.dt):
+            return message
+        stats.received -= 1
+        stats.invalid += 1
+        stats.invalid_by_kind[CLOCK_CHECK] += 1
+        return None
+
+    def _handle_state(self, item: Sample) -> None:
+        state = self._decode_timed("state", item, SensedState, self.i)
+        if state is None:
+            return
+        if self.state is None or state.tick > self.state.tick:
+            self.state = state
+            return
+        self.stats["state"].dropped += 1
+        if state.tick == self.done and self.last_command is not None:
+            # The world asks again: our command for that tick was lost on the way.
+            self.transport.put(self.keys.command(self.i), self.last_command, "command")
+            self.stats["command"].sent += 1
+            self.counts["commands_resent"] += 1
 
     def _handle_pose(self, item: Sample) -> None:
         robot = _robot_of(self.keys, item.key)
         if robot == self.i:
             return  # our own pose, heard through the swarm-wide subscription
-        pose = self.stats["pose"].decode_or_count(item.payload, Pose, self.n, key=item.key, robot_id=robot)
+        pose = self._decode_timed("pose", item, Pose, robot)
         if pose is not None and not self.table.update(pose):
             self.stats["pose"].dropped += 1  # an older or repeated pose
+
+    def _drain(self) -> None:
+        for item in self.events.drain():
+            self._handle(item)
 
     async def _next_events(self, timeout: float) -> None:
         """Wait for events (at most ``timeout`` s) and fold them all in."""
         if not await self.events.wait(max(timeout, 0.0)) and self.events.closed:
             raise InboxClosedError
-        for item in self.events.drain():
-            self._handle(item)
+        self._drain()
         gone = self.world_gone_since
         if gone is not None and time.monotonic() - gone > self.options.world_timeout_s:
             self.stop(f"the world has been gone for more than {self.options.world_timeout_s} s")
@@ -254,37 +472,63 @@ class RobotNode:
     # --- the tick --------------------------------------------------------------------------------------
 
     async def _follow_ticks(self) -> None:
-        done = -1
         while not self.stopping.is_set():
-            if self.state is None or self.state.tick <= done:
+            state = self.state
+            if state is None or state.tick <= self.done:
                 await self._next_events(timeout=1.0)
                 continue
-            state = self.state
-            added = self.poses.follow(state.neighbours)
-            self._publish_pose(state)
+            epoch = self.epoch
+            added = self._begin_tick(state)
             if self.options.mode == "lockstep":
                 await self._await_poses(state, asked=added)
-            self._send_command(state)
-            done = state.tick
+            if self.epoch == epoch:  # else the world went and came back meanwhile: start over
+                self._send_command(state)
+                self.done = state.tick
+                # The next tick's message faults go in force now: in lockstep every robot has switched
+                # before the world announces that tick, so none of its messages meets the old set.
+                self._switch_faults(state.tick + 1)
+
+    def _switch_faults(self, tick: int) -> None:
+        """Put the message faults of ``tick`` in force."""
+        if self.scheduled is not None:
+            self.scheduled.advance(tick)
+            self._drain()  # a partition switched on or off hides or shows tokens at once
+
+    def _begin_tick(self, state: SensedState) -> list[int]:
+        """Put this tick's faults in force, form the belief, follow the neighbours and publish our pose;
+        returns the neighbours newly subscribed."""
+        self._switch_faults(state.tick)
+        self.alterations.advance(state.tick)
+        self.belief = self.alterations.believed(state.position)
+        self.told = self.alterations.published(self.belief)
+        added = self.poses.follow(state.neighbours)
+        self._publish_pose(state)
+        return added
 
     async def _await_poses(self, state: SensedState, asked: list[int]) -> None:
-        """Wait for the listed neighbours' tick-k poses, re-publishing ours and asking for theirs."""
+        """Wait for the listed neighbours' tick-k poses, re-publishing ours and asking for theirs; robots
+        whose tokens are gone are not waited for."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.pose_deadline_s
         if asked:
             await self._ask_for_poses(asked)  # new subscriptions may have missed this tick's poses
         next_retry = loop.time() + self.options.retransmit_s
-        while (
-            missing := self.table.missing(state.neighbours, state.tick)
-        ).size and not self.stopping.is_set():
+        while (missing := self._missing(state)).size and not self.stopping.is_set():
             now = loop.time()
-            if now >= deadline or self.state.tick > state.tick:
-                return  # deadline passed, or the world moved on without us: use the freshest we have
+            if self.state is not state:
+                return  # the world moved on without us, or went: use the freshest we have
+            if now >= deadline:
+                self.counts["pose_deadline_misses"] += 1
+                return
             if now >= next_retry:
                 self._publish_pose(state)
                 await self._ask_for_poses(missing.tolist())
                 next_retry = loop.time() + self.options.retransmit_s
             await self._next_events(timeout=min(deadline, next_retry) - loop.time())
+
+    def _missing(self, state: SensedState) -> np.ndarray:
+        reachable = state.neighbours[~self.unreachable[state.neighbours]]
+        return self.table.missing(reachable, state.tick)
 
     async def _ask_for_poses(self, robots: list[int]) -> None:
         """Query the latched poses of ``robots`` and fold in the answers."""
@@ -297,7 +541,7 @@ class RobotNode:
     # --- sending ---------------------------------------------------------------------------------------
 
     def _publish_pose(self, state: SensedState) -> None:
-        pose = Pose(robot_id=self.i, tick=state.tick, t=state.t, position=state.position, stamp=time.time())
+        pose = Pose(robot_id=self.i, tick=state.tick, t=state.t, position=self.told, stamp=time.time())
         self.last_pose = encode(pose)
         self.transport.put(self.keys.pose(self.i), self.last_pose, "pose")
         self.stats["pose"].sent += 1
@@ -307,12 +551,14 @@ class RobotNode:
         known = np.zeros(self.n, dtype=bool)
         known[used] = True
         positions = self.table.positions.copy()
-        positions[self.i] = state.position
+        positions[self.i] = self.belief
         params = self.scenario.params
         out = robot_velocity(self.i, positions, known, state.obstacles, state.d_o, state.goal, params)
         age = max_age(self.table, used, state, in_ticks=self.options.mode == "lockstep")
-        command = command_from(self.i, state, out, int(used.size), age)
-        self.transport.put(self.keys.command(self.i), encode(command), "command")
+        velocity = self.alterations.commanded(out.u[0])
+        command = command_from(self.i, state, out, int(used.size), age, velocity)
+        self.last_command = encode(command)
+        self.transport.put(self.keys.command(self.i), self.last_command, "command")
         self.stats["command"].sent += 1
 
 

@@ -66,6 +66,8 @@ def add_parsers(subparsers: Any) -> None:
         metavar="S",
         help="give up this long after the world has gone, s (default 30)",
     )
+    _add_retransmit(agent, "re-publish the own pose and ask for missing neighbours' poses")
+    _add_faults(agent, "the message, sensing and actuation faults that name this robot")
     _add_run_arguments(agent)
     agent.set_defaults(func=run_agent_command)
 
@@ -77,9 +79,24 @@ def add_parsers(subparsers: Any) -> None:
     )
     add_scenario_arguments(world)
     world.add_argument("--out", metavar="DIR", help="run directory to write at the end")
-    _add_world_timing(world)
+    _add_world_timing(world, "send the state again to each robot whose command has not come")
     world.add_argument("--progress", action="store_true", help="show tick, live robots, robots arrived")
     _add_live(world)
+    _add_faults(
+        world, "the message faults that target the world; every fault is logged as it starts and ends"
+    )
+    world.add_argument(
+        "--tick-file",
+        metavar="PATH",
+        help='keep PATH holding {"tick", "t", "wall"} of the current tick (rewritten atomically, at most '
+        "every 20 ms), for tools that follow simulated time without a Zenoh session",
+    )
+    world.add_argument(
+        "--resume",
+        action="store_true",
+        help="take up the run a crashed world left in --out: its run.mcap is kept as run.<k>.mcap, its "
+        "ticks are copied into a new run.mcap and the run goes on from the next tick",
+    )
     _add_run_arguments(world)
     world.set_defaults(func=run_world_command)
 
@@ -116,7 +133,11 @@ def add_parsers(subparsers: Any) -> None:
         default="lockstep",
         help="lockstep or realtime (see `world --help`, --clock; default: lockstep)",
     )
-    _add_world_timing(launch)
+    _add_world_timing(
+        launch,
+        "the world sends the state again to robots whose command has not come, and the robots "
+        "re-publish their pose and ask for the missing ones",
+    )
     launch.add_argument(
         "--lease",
         type=float,
@@ -127,6 +148,7 @@ def add_parsers(subparsers: Any) -> None:
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     _add_live(launch)
+    _add_faults(launch, "given to the world and every robot (process faults are not applied by launch)")
     launch.set_defaults(func=run_launch_command)
 
 
@@ -141,7 +163,25 @@ def _add_live(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_world_timing(parser: argparse.ArgumentParser) -> None:
+def _add_faults(parser: argparse.ArgumentParser, which: str) -> None:
+    parser.add_argument(
+        "--faults",
+        metavar="FILE",
+        help=f"a resolved fault schedule (JSON, as the experiment runner writes it): {which}",
+    )
+
+
+def _add_retransmit(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument(
+        "--retransmit",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help=f"lockstep: while waiting, {what} this often, s (default 0.1)",
+    )
+
+
+def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str) -> None:
     parser.add_argument(
         "--join-timeout",
         type=float,
@@ -163,6 +203,7 @@ def _add_world_timing(parser: argparse.ArgumentParser) -> None:
         metavar="F",
         help="realtime: simulated seconds per wall-clock second (default 1)",
     )
+    _add_retransmit(parser, retransmit)
 
 
 def _keys(args: argparse.Namespace):
@@ -180,10 +221,24 @@ def _logging(args: argparse.Namespace) -> None:
     )
 
 
+def _faults(args: argparse.Namespace):
+    """The seed and events of ``--faults``, or None without it.
+
+    Raises:
+        ScheduleError: the file cannot be used.
+    """
+    if not args.faults:
+        return None
+    from nsb_swarm.deploy.schedule import load_faults
+
+    return load_faults(args.faults)
+
+
 def run_agent_command(args: argparse.Namespace) -> int:
     """The ``agent`` command."""
-    from nsb_swarm.agent.node import AgentOptions
+    from nsb_swarm.agent.node import AgentOptions, RobotFaults
     from nsb_swarm.deploy.processes import run_agent
+    from nsb_swarm.deploy.schedule import ScheduleError, robot_events
     from nsb_swarm.protocol.config import zenoh_config_from_args
 
     _logging(args)
@@ -191,15 +246,26 @@ def run_agent_command(args: argparse.Namespace) -> int:
         robot_id=args.id,
         mode=args.clock,
         pose_deadline_s=args.pose_deadline,
+        retransmit_s=args.retransmit,
         startup_timeout_s=args.startup_timeout,
         world_timeout_s=args.world_timeout,
     )
-    return run_agent(zenoh_config_from_args(args), _keys(args), options)
+    try:
+        schedule = _faults(args)
+    except ScheduleError as error:
+        print(f"nsb-swarm agent: {error}", file=sys.stderr)
+        return 2
+    faults = None
+    if schedule is not None:
+        seed, events = schedule
+        faults = RobotFaults(tuple(robot_events(events, args.id)), seed)
+    return run_agent(zenoh_config_from_args(args), _keys(args), options, faults)
 
 
 def run_world_command(args: argparse.Namespace) -> int:
     """The ``world`` command."""
     from nsb_swarm.deploy.processes import run_world
+    from nsb_swarm.deploy.schedule import ScheduleError
     from nsb_swarm.protocol.config import zenoh_config_from_args
     from nsb_swarm.world.node import WorldOptions
     from nsb_swarm.world.scenario import ScenarioError
@@ -210,15 +276,44 @@ def run_world_command(args: argparse.Namespace) -> int:
     except ScenarioError as error:
         print(f"nsb-swarm world: {error}", file=sys.stderr)
         return 2
+    try:
+        schedule = _faults(args)
+    except ScheduleError as error:
+        print(f"nsb-swarm world: {error}", file=sys.stderr)
+        return 2
+    if args.resume and not (args.out and (Path(args.out) / "run.mcap").exists()):
+        print("nsb-swarm world: --resume needs --out DIR holding the run.mcap to resume", file=sys.stderr)
+        return 2
     options = WorldOptions(
         mode=args.clock,
         join_timeout_s=args.join_timeout,
         command_deadline_s=args.deadline,
+        retransmit_s=args.retransmit,
         realtime_factor=args.realtime_factor,
         progress=args.progress,
     )
     out = Path(args.out) if args.out else None
-    return run_world(zenoh_config_from_args(args), _keys(args), scenario, options, out, args.live)
+    return run_world(
+        zenoh_config_from_args(args),
+        _keys(args),
+        scenario,
+        options,
+        out,
+        args.live,
+        faults=_world_faults(schedule),
+        tick_file=Path(args.tick_file) if args.tick_file else None,
+        resume=args.resume,
+    )
+
+
+def _world_faults(schedule):
+    if schedule is None:
+        return None
+    from nsb_swarm.deploy.schedule import world_events
+    from nsb_swarm.world.node import WorldFaults
+
+    seed, events = schedule
+    return WorldFaults(events=tuple(events), applied=tuple(world_events(events)), seed=seed)
 
 
 def run_router_command(args: argparse.Namespace) -> int:
@@ -250,7 +345,13 @@ def run_launch_command(args: argparse.Namespace) -> int:
         str(args.deadline),
         "--realtime-factor",
         str(args.realtime_factor),
+        "--retransmit",
+        str(args.retransmit),
     ]
+    agent_args = ["--clock", args.mode, "--retransmit", str(args.retransmit)]
+    if args.faults:
+        world_args += ["--faults", args.faults]
+        agent_args += ["--faults", args.faults]
     if not args.quiet:
         world_args.append("--progress")
     if args.live is not None:
@@ -261,7 +362,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
             swarm.start_router()
         world = swarm.start_world(scenario_argv(args), world_args)
         for i in range(scenario.n_robots):
-            swarm.start_agent(i, ["--clock", args.mode])
+            swarm.start_agent(i, agent_args)
         swarm.write_manifest(Path(args.out) / "launch.json")
         if not args.quiet:
             print(

@@ -3,16 +3,23 @@ close the session on every path out.
 
 These functions are what ``nsb-swarm agent``, ``nsb-swarm world`` and ``nsb-swarm router`` run, and what the
 launcher runs in its forked children, so a launched swarm and hand-started processes behave the same.
+
+With faults, a process's Zenoh transport is wrapped in a seeded ``FaultyTransport``: robot i's draws from
+``numpy.random.default_rng([seed, i])``, the world's from ``default_rng([seed])``. A world started with
+``resume`` takes up the run a crashed world left in its run directory (see ``resume_recording``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,19 +37,36 @@ def _on_signals(loop: asyncio.AbstractEventLoop, stop: Callable[[str], None]) ->
         loop.add_signal_handler(sig, stop, sig.name)
 
 
-def _open_transport(config, qos_mode: str):
+def _open_transport(config, qos_mode: str, robot_id: int | None = None, fault_seed: int | None = None):
+    """The process's Zenoh transport; wrapped in a ``FaultyTransport`` when it has message faults to apply
+    (``fault_seed`` given)."""
     from nsb_swarm.protocol.zenoh_transport import ZenohTransport
 
-    return ZenohTransport(config, qos_mode=qos_mode)
+    transport = ZenohTransport(config, qos_mode=qos_mode)
+    if fault_seed is None:
+        return transport
+    import numpy as np
+
+    from nsb_swarm.protocol.faults import FaultyTransport
+
+    entropy = [fault_seed] if robot_id is None else [fault_seed, robot_id]
+    return FaultyTransport(transport, robot_id, np.random.default_rng(entropy))
 
 
-def run_agent(config, keys: Keys, options) -> int:
-    """Run one robot until the world stops it, a signal arrives or it fails; returns the exit code."""
-    from nsb_swarm.agent.node import RobotNode
+def run_agent(config, keys: Keys, options, faults=None) -> int:
+    """Run one robot until the world stops it, a signal arrives or it fails; returns the exit code.
+
+    Args:
+        faults: the robot's ``agent.node.RobotFaults``, or None.
+    """
+    from nsb_swarm.agent.node import RobotFaults, RobotNode
+
+    faults = faults or RobotFaults()
+    seed = faults.seed if faults.message else None
 
     async def main() -> int:
-        with _open_transport(config, options.mode) as transport:
-            node = RobotNode(transport, keys, options)
+        with _open_transport(config, options.mode, options.robot_id, seed) as transport:
+            node = RobotNode(transport, keys, options, faults)
             _on_signals(asyncio.get_running_loop(), node.stop)
             try:
                 reason = await node.run()
@@ -55,21 +79,130 @@ def run_agent(config, keys: Keys, options) -> int:
     return asyncio.run(main())
 
 
+class TickFile:
+    """Keeps a file holding ``{"tick": k, "t": t, "wall": time.time()}`` of the world's current tick,
+    rewritten atomically (write, then rename) at most every ``min_period_s``: how a process without a
+    Zenoh session follows simulated time."""
+
+    def __init__(
+        self, path: Path, min_period_s: float = 0.02, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        """Write to ``path`` (its folder must exist) at most every ``min_period_s`` seconds of ``clock``."""
+        self.path = Path(path)
+        self.min_period_s = min_period_s
+        self.clock = clock
+        self._written: tuple[int, float] | None = None
+
+    def __call__(self, tick: int, t: float) -> None:
+        """The world is on ``tick`` (simulated time ``t``, s): say so unless it was said just now."""
+        now = self.clock()
+        if self._written is not None and (
+            self._written[0] == tick or now - self._written[1] < self.min_period_s
+        ):
+            return
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps({"tick": tick, "t": t, "wall": time.time()}))
+        os.replace(tmp, self.path)
+        self._written = (tick, now)
+
+
+def resume_recording(out_dir: Path):
+    """The recording a crashed world left as ``out_dir/run.mcap``, which is renamed ``run.<k>.mcap``
+    (k = 1, 2, ... the first free) so that the resumed world can write a new ``run.mcap``.
+
+    Raises:
+        FileNotFoundError: there is no ``run.mcap`` to resume.
+        ValueError: the file holds no readable recording.
+    """
+    from nsb_swarm.world.recording import read_recording
+
+    path = Path(out_dir) / "run.mcap"
+    recording = read_recording(path)
+    k = 1
+    while (kept := path.with_name(f"run.{k}.mcap")).exists():
+        k += 1
+    path.rename(kept)
+    return recording
+
+
+def copy_recording(recording, recorder) -> None:
+    """Write a recording's ticks, obstacle changes and log messages into ``recorder`` (a ``RunRecorder``),
+    each log before the first tick after it; raw protocol messages are not copied."""
+    changes = {obstacles.tick: obstacles for obstacles in recording.obstacles}
+    logs = collections.deque(recording.logs)
+    for k, t in zip(recording.ticks.tolist(), recording.times.tolist(), strict=True):
+        while logs and logs[0].t <= t:
+            _copy_log(logs.popleft(), recorder)
+        geometry = {}
+        if k in changes:
+            o = changes[k]
+            geometry = {"obstacles": o.centres, "d_o": o.d_o, "radii": o.radii}
+        recorder.write_tick(
+            k,
+            t,
+            recording.positions[k],
+            recording.velocities[k],
+            recording.active[k],
+            {name: values[k] for name, values in recording.monitor.items()},
+            live=recording.live[k],
+            extras={name: values[k] for name, values in recording.extras.items()},
+            **geometry,
+        )
+    for entry in logs:
+        _copy_log(entry, recorder)
+
+
+def _copy_log(entry, recorder) -> None:
+    recorder.log(entry.t, entry.text, level=entry.level, name=entry.name)
+
+
 def run_world(
-    config, keys: Keys, scenario, options, out_dir: Path | None, live_port: int | None = None
+    config,
+    keys: Keys,
+    scenario,
+    options,
+    out_dir: Path | None,
+    live_port: int | None = None,
+    faults=None,
+    tick_file: Path | None = None,
+    resume: bool = False,
 ) -> int:
     """Run the world until the horizon (or a signal), stop the swarm and write the run directory.
 
     With ``out_dir`` the world records ``out_dir/run.mcap`` as it goes (flushed about every second); with
     ``live_port`` it serves the run to Foxglove on ``ws://127.0.0.1:<live_port>``.
+
+    Args:
+        faults: the schedule as ``world.node.WorldFaults``, or None.
+        tick_file: keep this file telling the tick the world is on (``TickFile``).
+        resume: take up the run recorded in ``out_dir/run.mcap`` by a world that crashed (see
+            ``resume_recording``): its ticks are copied into the new recording and the run goes on
+            from the next tick.
+
+    Raises:
+        ValueError: ``resume`` without ``out_dir``.
     """
-    from nsb_swarm.world.node import JoinTimeoutError, WorldNode
+    from nsb_swarm.world.node import JoinTimeoutError, WorldFaults, WorldNode
+
+    if resume and out_dir is None:
+        raise ValueError("resuming needs the run directory of the crashed world")
+    faults = faults or WorldFaults()
+    recording = resume_recording(out_dir) if resume else None
+    listeners = [TickFile(tick_file)] if tick_file is not None else []
+    seed = faults.seed if faults.applied else None
 
     async def main() -> int:
         with contextlib.ExitStack() as stack:
             sinks = _sinks(stack, scenario, out_dir, live_port)
-            transport = stack.enter_context(_open_transport(config, options.mode))
-            node = WorldNode(transport, keys, scenario, options, sinks=sinks)
+            transport = stack.enter_context(_open_transport(config, options.mode, None, seed))
+            node = WorldNode(transport, keys, scenario, options, sinks, faults, listeners)
+            if recording is not None:
+                try:
+                    node.restore(recording)
+                except ValueError as error:
+                    print(f"world: cannot resume the run in {out_dir}: {error}", file=sys.stderr)
+                    return EXIT_ERROR
+                copy_recording(recording, sinks[0])
             _on_signals(asyncio.get_running_loop(), node.request_stop)
             try:
                 result = await node.run()
@@ -113,6 +246,10 @@ def write_world_result(result, out_dir: Path) -> dict:
         "ticks_per_s": result.ticks_per_s,
         "deadline_misses": int(result.run.extras["deadline_miss"].sum()) if result.run.steps else 0,
         "membership": result.membership,
+        "faults": result.faults,
+        "fault_counters": result.fault_counters,
+        "resumed_from": result.resumed_from,
+        "states_resent": result.states_resent,
         "streams": result.stats,
         "robots": {str(i): counters for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,

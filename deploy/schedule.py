@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import importlib.resources
+import json
 import math
 import re
 import sys
@@ -121,7 +122,8 @@ class DownParams:
 
 @dataclass(frozen=True)
 class PoseNoiseParams:
-    """pose_noise: the world adds zero-mean Gaussian noise to the position it tells the robot.
+    """pose_noise: the robot's process adds zero-mean Gaussian noise to its own position, which it then
+    believes (controls on) and publishes; the world still integrates the truth.
 
     Attributes:
         sigma_m: standard deviation per axis, metres, >= 0.
@@ -469,6 +471,11 @@ class FaultEvent:
         """An id unique within the schedule, for ``FaultyTransport.activate``: ``"<entry>-<fault>"``."""
         return f"{self.entry}-{self.fault}"
 
+    @property
+    def category(self) -> str:
+        """The fault's category (``FaultKind.category``): process, message, sensing, world or kernel."""
+        return FAULTS[self.fault].category
+
 
 def parse_schedule(text: str, file: str = "<string>") -> Schedule:
     """Read a schedule from TOML text (``seed``, ``[[fault]]`` entries and ``[heal]`` only).
@@ -547,6 +554,26 @@ def _event(
     )
 
 
+def robot_events(events: Iterable[FaultEvent], robot_id: int) -> list[FaultEvent]:
+    """The events robot ``robot_id``'s own process applies: the message and sensing faults that name it
+    (a partition names every robot it splits)."""
+    return [
+        event
+        for event in events
+        if event.category in ("message", "sensing") and not event.world and robot_id in event.robot_ids
+    ]
+
+
+def world_events(events: Iterable[FaultEvent]) -> list[FaultEvent]:
+    """The message faults the world's process applies: those that target the world, and every partition
+    (the world cuts its side when ``world_group`` names one, and is left whole otherwise)."""
+    return [
+        event
+        for event in events
+        if event.category == "message" and (event.world or event.fault == "partition")
+    ]
+
+
 def _robots(entry: FaultEntry, n: int, rng: np.random.Generator) -> tuple[int, ...]:
     if _explicit_partition(entry):
         ids = tuple(sorted(i for group in entry.params.groups for i in group))
@@ -570,6 +597,112 @@ def _end(entry: FaultEntry, start: float, span: float | None, heal_s: float | No
     else:
         return None
     return end if heal_s is None or end is None else min(end, heal_s)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The resolved schedule as JSON: the file ``agent --faults`` and ``world --faults`` read.
+
+FAULTS_FILE = "<faults>"
+"""How errors name a faults text read without a file name."""
+
+_EVENT_KEYS = ("start_s", "end_s", "fault", "robot_ids", "params", "world", "entry")
+
+
+def faults_to_json(events: Iterable[FaultEvent], seed: int) -> str:
+    """The resolved schedule of one run as JSON text: ``{"seed": seed, "events": [...]}``.
+
+    Each event is an object with the fields of ``FaultEvent``; its ``params`` are the fields of its
+    parameter dataclass (for a partition, of its ``PartitionSpec``), tuples written as arrays.
+
+    Args:
+        events: the run's events (``resolve``), in order.
+        seed: the run's seed: robot i's fault layer draws from ``numpy.random.default_rng([seed, i])``.
+    """
+    listed = [
+        {
+            "start_s": event.start_s,
+            "end_s": event.end_s,
+            "fault": event.fault,
+            "robot_ids": list(event.robot_ids),
+            "params": dataclasses.asdict(event.params),
+            "world": event.world,
+            "entry": event.entry,
+        }
+        for event in events
+    ]
+    return json.dumps({"seed": seed, "events": listed}, indent=2, allow_nan=False) + "\n"
+
+
+def faults_from_json(text: str, file: str = FAULTS_FILE) -> tuple[int, list[FaultEvent]]:
+    """Read what ``faults_to_json`` writes: the seed and the events, parameters validated again.
+
+    Raises:
+        ScheduleError: not JSON, not of this shape, an unknown fault, or a parameter refused (``where`` is
+            ``events[i]`` for the i-th event).
+    """
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ScheduleError(file, error.lineno, "JSON", error.msg) from None
+    if not isinstance(data, dict) or set(data) != {"seed", "events"}:
+        raise ScheduleError(file, None, "faults", 'expected an object with exactly "seed" and "events"')
+    seed = data["seed"]
+    if type(seed) is not int or seed < 0:
+        raise ScheduleError(file, None, "seed", f"expected a non-negative integer, got {seed!r}")
+    if not isinstance(data["events"], list):
+        raise ScheduleError(file, None, "events", "expected an array of events")
+    return seed, [_event_from_json(raw, f"events[{i}]", file) for i, raw in enumerate(data["events"])]
+
+
+def load_faults(path: str | Path) -> tuple[int, list[FaultEvent]]:
+    """Read a faults file (see ``faults_from_json``)."""
+    return faults_from_json(_read_text(path), str(path))
+
+
+def _event_from_json(raw: Any, where: str, file: str) -> FaultEvent:
+    def fail(reason: str) -> ScheduleError:
+        return ScheduleError(file, None, where, reason)
+
+    if not isinstance(raw, dict) or set(raw) != set(_EVENT_KEYS):
+        raise fail(f"expected an object with exactly the keys {', '.join(_EVENT_KEYS)}")
+    kind = FAULTS.get(raw["fault"])
+    if kind is None:
+        raise fail(f"unknown fault {raw['fault']!r}")
+    times = [raw["start_s"]] + ([] if raw["end_s"] is None else [raw["end_s"]])
+    if not all(_is_seconds(value) for value in times):
+        raise fail("start_s and end_s must be non-negative numbers of seconds (end_s may be null)")
+    ids = raw["robot_ids"]
+    if not isinstance(ids, list) or not all(type(i) is int and i >= 0 for i in ids):
+        raise fail(f"robot_ids: expected a list of robot ids, got {ids!r}")
+    if not isinstance(raw["world"], bool) or type(raw["entry"]) is not int or raw["entry"] < 0:
+        raise fail("world must be true or false and entry a non-negative integer")
+    return FaultEvent(
+        start_s=float(raw["start_s"]),
+        end_s=None if raw["end_s"] is None else float(raw["end_s"]),
+        fault=kind.name,
+        robot_ids=tuple(ids),
+        params=_params_from_json(kind, raw["params"], fail),
+        world=raw["world"],
+        entry=raw["entry"],
+    )
+
+
+def _is_seconds(value: Any) -> bool:
+    number = not isinstance(value, bool) and isinstance(value, (int, float))
+    return number and math.isfinite(value) and value >= 0
+
+
+def _params_from_json(kind: FaultKind, raw: Any, fail: Callable[[str], ScheduleError]) -> Any:
+    # A resolved partition carries the PartitionSpec of its groups, not the PartitionParams written.
+    build = PartitionSpec if kind.name == "partition" else kind.params
+    if not isinstance(raw, dict):
+        raise fail(f"params: expected an object, got {raw!r}")
+    try:
+        return build(**raw)
+    except TypeError as error:
+        raise fail(f"params of {kind.name}: {error}") from None
+    except FaultSpecError as problem:
+        raise fail(f"param {problem.param}: {problem.reason}") from None
 
 
 # ---------------------------------------------------------------------------------------------------------

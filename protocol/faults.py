@@ -27,8 +27,14 @@ Determinism: each activation takes its own child generator from ``rng`` (``Gener
 decision of that fault is drawn from it, so a fault's decisions depend only on the seed, the activation
 order and the messages it examines, in the order it examines them.
 
-Queries, queryables and liveliness tokens pass untouched, except that a partition also hides the tokens
-of the other side: they are reported gone when it starts and back when it ends.
+Queries: the replies a query gathers meet the faults as incoming messages of their key's stream (a
+partition cuts the replies from the other side, a drop loses some); a reply a fault retimes comes too
+late for its query and is lost. The query itself, queryables and liveliness tokens pass untouched,
+except that a partition also hides the tokens of the other side: they are reported gone when it starts
+and back when it ends.
+
+Switching by simulated time: ``ScheduledFaults`` holds the faults of a schedule (any objects shaped like
+``ScheduledFault``) and, told the tick a process is on, switches on exactly those whose window holds it.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -734,6 +740,22 @@ class FaultyTransport(TransportWrapper):
         handle.also(lambda: self._forget(watcher))
         return handle
 
+    async def query(self, selector: str, timeout: float) -> list[Sample]:
+        self._check_open()
+        replies = await self.inner.query(selector, timeout)
+        heard: list[Sample] = []
+        lane = next(self._lanes)
+        for sample in replies:
+            key = sample.key
+            item = _Item(
+                sample.payload,
+                stream_of_key(key),
+                ("in", lane, key),
+                lambda data, key=key: heard.append(Sample(key, data)),
+            )
+            _deliver(self._enter(item))
+        return list(heard)  # a copy: what a fault delivers later is not for this query
+
     def _inner_put(self, key: str, payload: bytes, stream: str) -> None:
         # Delayed puts come from the timer thread while the loop puts too; publisher caches are not locked.
         with self._put_lock:
@@ -847,3 +869,101 @@ class _Watcher:
 def _deliver(items: list[_Item]) -> None:
     for item in items:
         item.deliver(item.payload)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Switching faults by simulated time.
+
+TICK_TOLERANCE = 1e-9
+"""Fraction of a step forgiven when a time is turned into a tick (``10.0 / 0.1`` is not exactly 100)."""
+
+
+def first_tick(t: float, dt: float) -> int:
+    """The first tick whose simulated time k dt is at or after ``t`` (both seconds)."""
+    return max(0, math.ceil(t / dt - TICK_TOLERANCE))
+
+
+class ScheduledFault(Protocol):
+    """A fault of a resolved schedule as a process sees it; ``deploy.schedule.FaultEvent`` is one.
+
+    Attributes:
+        fault_id: unique within the schedule.
+        fault: the fault's name.
+        start_s: start, seconds of simulated time.
+        end_s: end, seconds of simulated time; None: never.
+        robot_ids: the robots it names.
+        params: its parameters (a ``FaultSpec`` for a message fault).
+        world: whether it targets the world.
+        entry: the schedule entry it came from.
+    """
+
+    @property
+    def fault_id(self) -> str: ...
+    @property
+    def fault(self) -> str: ...
+    @property
+    def start_s(self) -> float: ...
+    @property
+    def end_s(self) -> float | None: ...
+    @property
+    def robot_ids(self) -> tuple[int, ...]: ...
+    @property
+    def params(self) -> Any: ...
+    @property
+    def world(self) -> bool: ...
+    @property
+    def entry(self) -> int: ...
+
+
+def is_active(event: ScheduledFault, tick: int, dt: float) -> bool:
+    """Whether ``event`` is in force at ``tick`` (step ``dt``, s): from the first tick at or after its start
+    up to, not including, the first tick at or after its end."""
+    if tick < first_tick(event.start_s, dt):
+        return False
+    return event.end_s is None or tick < first_tick(event.end_s, dt)
+
+
+class ScheduledFaults:
+    """The message faults of a schedule, switched on a ``FaultyTransport`` as simulated time goes.
+
+    ``advance(tick)`` leaves exactly the faults in force at ``tick`` switched on, whichever tick came
+    before: a run that goes back to an earlier tick (a world that resumes) switches back too.
+    """
+
+    def __init__(self, transport: FaultyTransport, events: Sequence[ScheduledFault], dt: float) -> None:
+        """Hold ``events`` (their ``params`` are ``FaultSpec``s) for ``transport``; ``dt`` is the step, s.
+
+        Raises:
+            TypeError: an event whose params are not a message fault's specification.
+        """
+        for event in events:
+            if type(event.params) not in _STAGES:
+                raise TypeError(f"{event.fault_id}: not a message fault: {event.params!r}")
+        self.transport = transport
+        self.events = tuple(events)
+        self.dt = dt
+        self._on: set[str] = set()
+
+    def advance(self, tick: int) -> tuple[list[ScheduledFault], list[ScheduledFault]]:
+        """Switch the faults for ``tick``; returns the events switched on and those switched off."""
+        started, ended = [], []
+        for event in self.events:
+            wanted = is_active(event, tick, self.dt)
+            if wanted and event.fault_id not in self._on:
+                self.transport.activate(event.fault_id, event.params)
+                self._on.add(event.fault_id)
+                started.append(event)
+            elif not wanted and event.fault_id in self._on:
+                self.transport.deactivate(event.fault_id)
+                self._on.discard(event.fault_id)
+                ended.append(event)
+        return started, ended
+
+    def counters(self) -> dict[str, float]:
+        """The transport's counters flattened for telemetry: ``fault.<id>.<stream>.<counter>`` -> count."""
+        return {
+            f"fault.{fault_id}.{stream}.{name}": float(count)
+            for fault_id, streams in self.transport.counters().items()
+            for stream, counts in streams.items()
+            for name, count in counts.items()
+        }

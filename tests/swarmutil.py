@@ -101,3 +101,87 @@ def alive(pid: int) -> bool:
     with contextlib.suppress(OSError), open(f"/proc/{pid}/stat") as stat:
         return stat.read().split(")")[-1].split()[0] != "Z"
     return False
+
+
+def write_faults(path: Path, schedule: str, n_robots: int, dt: float, seed: int = 0) -> Path:
+    """Resolve a TOML fault schedule for a swarm of ``n_robots`` (step ``dt``, s) and write it as the JSON
+    ``--faults`` file at ``path``."""
+    from nsb_swarm.deploy.schedule import faults_to_json, parse_schedule, resolve
+
+    events = resolve(parse_schedule(schedule, str(path)), n_robots, dt=dt)
+    path.write_text(faults_to_json(events, seed))
+    return path
+
+
+FAST_RECONNECT = "connect/retry:{period_init_ms:100,period_max_ms:500,period_increase_factor:2}"
+"""A Zenoh override that makes peers retry a lost endpoint every 0.5 s at most (Zenoh's default backs off
+to 4 s), so the robots find a restarted world quickly."""
+
+
+def scripted_argv(spec: dict) -> list[str]:
+    """The command line of a child that runs ``scripted_main`` on ``spec`` (see there)."""
+    here = str(Path(__file__).resolve().parent)
+    code = f"import sys; sys.path.insert(0, {here!r}); import swarmutil; sys.exit(swarmutil.scripted_main())"
+    return [sys.executable, "-c", code, json.dumps(spec)]
+
+
+def scripted_main() -> int:
+    """Run a swarm whose processes are killed and started again at given ticks; the child's entry point.
+
+    ``sys.argv[1]`` is a JSON object: ``out`` (the run directory), ``scenario`` (the world's scenario flags),
+    ``robots`` (N), ``world_args``, ``agent_args`` and ``extra`` (flags of every process) and ``actions``,
+    each ``{"tick": k, "sleep_s": s, "do": ..., "robot": i}``: once the world's tick file says tick k (or
+    later), wait ``sleep_s`` of wall time and do it: ``kill_robot``, ``start_robot`` (the same flags
+    again), ``kill_world`` or ``resume_world`` (started again with ``--resume``). The world's tick file is
+    ``out/tick.json``; what was done, with wall times and pids, goes to ``out/script.json``. Returns the
+    exit code of the last world.
+    """
+    from nsb_swarm.deploy.launch import Swarm
+
+    spec = json.loads(sys.argv[1])
+    out = Path(spec["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    tick_file = out / "tick.json"
+    world_args = ["--out", str(out), "--tick-file", str(tick_file), *spec["world_args"]]
+    done = []
+    with Swarm(extra=spec["extra"]) as swarm:
+        swarm.start_world(spec["scenario"], world_args)
+        for i in range(spec["robots"]):
+            swarm.start_agent(i, spec["agent_args"])
+        swarm.write_manifest(out / "launch.json")
+        for action in spec["actions"]:
+            tick = _await_tick(tick_file, action["tick"], swarm)
+            time.sleep(action.get("sleep_s", 0.0))
+            done.append(
+                {**action, "seen_tick": tick, "wall": time.time(), **_act(swarm, spec, world_args, action)}
+            )
+        world = swarm.children["world"].process
+        world.join()
+        for child in swarm.children.values():
+            child.process.join(20.0)
+    (out / "script.json").write_text(json.dumps(done, indent=2))
+    return world.exitcode
+
+
+def _await_tick(tick_file: Path, tick: int, swarm) -> int:
+    while True:
+        with contextlib.suppress(FileNotFoundError, json.JSONDecodeError, KeyError):
+            seen = json.loads(tick_file.read_text())["tick"]
+            if seen >= tick:
+                return seen
+        if not swarm.children["world"].process.is_alive():
+            raise RuntimeError(f"the world ended before tick {tick}")
+        time.sleep(0.005)
+
+
+def _act(swarm, spec: dict, world_args: list[str], action: dict) -> dict:
+    """Do one action of ``scripted_main``; returns the pids it touched."""
+    name = "world" if action["do"] in ("kill_world", "resume_world") else f"robot {action['robot']}"
+    if action["do"].startswith("kill"):
+        pid = swarm.children[name].pid
+        os.kill(pid, signal.SIGKILL)
+        swarm.children.pop(name).process.join(10.0)
+        return {"pid": pid}
+    if action["do"] == "start_robot":
+        return {"pid": swarm.start_agent(action["robot"], spec["agent_args"]).pid}
+    return {"pid": swarm.start_world(spec["scenario"], [*world_args, "--resume"]).pid}

@@ -144,6 +144,8 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
                 stalled=False,
                 neighbours_heard=0,
                 max_age=0.0,
+                saturated=False,
+                sigma_o=None,
                 stamp=0.0,
             )
         )
@@ -155,7 +157,7 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
         (keys.pose(3), msgpack.packb(old)),
         (keys.command(2), msgpack.packb(command)),
         (keys.command(2), b"\xc1"),
-        (keys.tick, msgpack.packb([1, 2, 3])),
+        (keys.control, msgpack.packb([1, 2, 3])),
         (keys.state(1), msgpack.packb({"v": PROTOCOL_VERSION, "type": "sensed_state"})),
     ]
 
@@ -179,8 +181,9 @@ def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_pat
     world = world_json(tmp_path)
     assert world["streams"]["command"]["invalid"] >= 20
     robots = world["robots"]
-    assert all(robots[str(i)]["pose.invalid"] >= 20 for i in range(9))
-    assert all(robots[str(i)]["tick.invalid"] >= 20 for i in range(9))
+    # robot 3 ignores what comes on its own pose key; every other robot checks it
+    assert all(robots[str(i)]["pose.invalid"] >= 20 for i in range(9) if i != 3)
+    assert all(robots[str(i)]["control.invalid"] >= 20 for i in range(9))
     assert robots["1"]["state.invalid"] >= 20
 
 

@@ -10,21 +10,35 @@ command misses it holds still for the step and the miss is counted. Realtime: th
 fixed wall-clock rate with the latest command of each robot (zero-order hold) and records the command's age.
 
 Membership is liveliness: a robot whose token goes is no longer live; its body stays where it stopped and
-is reported to the others as an obstacle. A robot whose token comes back is live again from the next tick.
+is reported to the others as an obstacle. A robot whose token comes back is live again from the next tick,
+where its body stood, and its body is no longer an obstacle.
+
+Recovery (lockstep): while it waits for commands the world sends the state again, every
+``retransmit_s``, to each live robot whose command has not come; a robot that already answered sends its
+command again. A world that crashed is replaced by one that ``restore``s the recording it left and goes
+on from the next tick.
+
+Faults (``WorldFaults``): the world switches the message faults aimed at it on its ``FaultyTransport`` by
+tick, and logs every fault of the schedule as it starts and ends in this process (``fault_log``, and the
+sinks' log under the name ``fault``), with the tick and wall time.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nsb_swarm.protocol.bridge import Inbox
+from nsb_swarm.protocol.faults import FaultyTransport, ScheduledFault, ScheduledFaults, first_tick
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.messages import (
     Command,
@@ -40,9 +54,17 @@ from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
 from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
 from nsb_swarm.world.scenario import Scenario, interaction_reach, sensed_obstacles
 
+if TYPE_CHECKING:  # the recording's reader (foxglove, mcap) is only needed by a world that resumes
+    from nsb_swarm.world.recording import LogEntry, Recording
+
 _LOG = logging.getLogger("nsb_swarm.world")
 
 MODES = ("lockstep", "realtime")
+
+MEMBERSHIP_LOG = "membership"
+FAULT_LOG = "fault"
+"""Reporter names of the log messages a world writes as JSON (one membership event, one fault event);
+a resumed world reads its predecessor's back from the recording."""
 
 
 class JoinTimeoutError(TimeoutError):
@@ -63,7 +85,10 @@ class WorldOptions:
         mode: ``"lockstep"`` or ``"realtime"``.
         join_timeout_s: the longest wait for every robot's liveliness token before the first tick, s.
         command_deadline_s: lockstep: the longest wait for the commands of one tick, s.
-        first_tick_deadline_s: lockstep: the same for tick 0, while the links between robots still form, s.
+        first_tick_deadline_s: lockstep: the same for the first tick a world plays (tick 0, or the first
+            after a resume), while the links between robots still form, s.
+        retransmit_s: lockstep: while waiting, send the state again this often to each live robot whose
+            command has not come, s.
         realtime_factor: realtime: simulated seconds per wall-clock second.
         stop_timeout_s: at the end, the longest wait for the robots to withdraw their tokens, s.
         progress: print a progress line (tick, live robots, robots arrived) on stderr.
@@ -73,6 +98,7 @@ class WorldOptions:
     join_timeout_s: float = 30.0
     command_deadline_s: float = 2.0
     first_tick_deadline_s: float = 20.0
+    retransmit_s: float = 0.1
     realtime_factor: float = 1.0
     stop_timeout_s: float = 5.0
     progress: bool = False
@@ -80,29 +106,68 @@ class WorldOptions:
 
 @dataclass
 class Membership:
-    """Who is in the swarm, as the world's liveliness view says, and what changed when."""
+    """Who is in the swarm, as the world's liveliness view says, and what changed when.
+
+    Attributes:
+        n_robots: N.
+        present: (N,) bool, the robots whose tokens are there now.
+        live: (N,) bool, the robots taking part in the tick being played: one that goes leaves at once,
+            one that comes is admitted at the start of the next tick (``admit``).
+        events: one ``{"robot", "event": "joined" | "left", "tick", "wall"}`` per change, ``wall`` the
+            time (``time.time()``, s) the world saw it.
+    """
 
     n_robots: int
+    present: np.ndarray = field(init=False)
     live: np.ndarray = field(init=False)
     events: list[dict] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        self.present = np.zeros(self.n_robots, dtype=bool)
         self.live = np.zeros(self.n_robots, dtype=bool)
 
-    def apply(self, robot: int, alive: bool, tick: int) -> bool:
-        """Record a token appearing or going; returns whether the robot's status changed."""
-        if self.live[robot] == alive:
-            return False
-        self.live[robot] = alive
-        self.events.append(
-            {"robot": robot, "event": "joined" if alive else "left", "tick": tick, "wall": time.time()}
-        )
-        return True
+    def apply(self, robot: int, alive: bool, tick: int) -> dict | None:
+        """Record a token appearing or going during ``tick``; returns the event (None: no change)."""
+        if self.present[robot] == alive:
+            return None
+        self.present[robot] = alive
+        if not alive:
+            self.live[robot] = False
+        event = {"robot": robot, "event": "joined" if alive else "left", "tick": tick, "wall": time.time()}
+        self.events.append(event)
+        return event
+
+    def admit(self) -> np.ndarray:
+        """Make every present robot live; returns the ids admitted now."""
+        admitted = np.flatnonzero(self.present & ~self.live)
+        self.live |= self.present
+        return admitted
+
+
+@dataclass(frozen=True)
+class WorldFaults:
+    """The fault schedule as the world sees it.
+
+    Attributes:
+        events: every event of the run's schedule: the world logs each as it starts and ends.
+        applied: the message faults the world's own transport applies (``params`` a ``FaultSpec``; the
+            world's transport must then be a ``FaultyTransport``).
+        seed: the run's fault seed (the world's fault layer draws from ``default_rng([seed])``).
+    """
+
+    events: tuple[ScheduledFault, ...] = ()
+    applied: tuple[ScheduledFault, ...] = ()
+    seed: int = 0
 
 
 @dataclass
 class WorldResult:
-    """What a world run produced: the run, membership changes and per-stream counters."""
+    """What a world run produced: the run, membership changes and per-stream counters.
+
+    ``wall_s``, ``ticks_per_s``, ``tick_wall_s`` and the counters are this process's own; ``run``,
+    ``membership`` and ``faults`` include what a crashed predecessor recorded (``resumed_from`` is the
+    tick this world started at, None when it started the run).
+    """
 
     run: Run
     membership: list[dict]
@@ -113,6 +178,10 @@ class WorldResult:
     join_s: float
     stop_reason: str
     tick_wall_s: list[float]
+    faults: list[dict]
+    fault_counters: dict[str, float]
+    resumed_from: int | None
+    states_resent: int
 
 
 class WorldNode:
@@ -125,6 +194,8 @@ class WorldNode:
         scenario: Scenario,
         options: WorldOptions,
         sinks: tuple = (),
+        faults: WorldFaults = WorldFaults(),
+        tick_listeners: Sequence[Callable[[int, float], None]] = (),
     ) -> None:
         """Bind the world to a transport (owned and closed by the caller), the run's keys and a scenario.
 
@@ -132,26 +203,43 @@ class WorldNode:
             sinks: objects with ``write_tick(...)``, ``log(...)`` and ``write_protocol(...)`` that
                 receive every tick, event and protocol message (world.recording.RunRecorder, the live
                 view of world.live); ``write_protocol`` is optional.
+            faults: the schedule to log and the message faults to apply.
+            tick_listeners: called with (tick, simulated time in s) when a tick starts and, lockstep,
+                every ``retransmit_s`` while it waits (the tick file of ``deploy.processes``).
+
+        Raises:
+            ValueError: unknown mode.
+            TypeError: message faults to apply without a ``FaultyTransport``.
         """
         if options.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {options.mode!r}")
+        if faults.applied and not isinstance(transport, FaultyTransport):
+            raise TypeError("message faults need the world's transport to be a FaultyTransport")
         self.transport = transport
         self.keys = keys
         self.scenario = scenario
         self.options = options
         self.sinks = tuple(sinks)
         self.protocol_sinks = tuple(s for s in self.sinks if hasattr(s, "write_protocol"))
-        self.bodies_recorded = -1
+        self.tick_listeners = tuple(tick_listeners)
+        self.fault_events = faults.events
+        self.scheduled = ScheduledFaults(transport, faults.applied, scenario.dt) if faults.applied else None
+        self.fault_log: list[dict] = []
+        self.bodies_recorded: tuple | None = None
         self.n = scenario.n_robots
         self.members = Membership(self.n)
+        self.expected = np.ones(self.n, dtype=bool)
         streams = ("tick", "state", "command", "control", "telemetry")
         self.stats = {name: StreamStats(name) for name in streams}
         self.robot_counters: dict[int, dict[str, float]] = {}
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.commands: dict[int, Command] = {}
+        self.states: dict[int, bytes] = {}
+        self.states_resent = 0
         self.builder = RunBuilder(scenario)
         self.reach = interaction_reach(scenario)
         self.tick = 0
+        self.resumed_from: int | None = None
         self.misses = 0
         self.tick_started: list[float] = []
         self.bodies: dict[int, np.ndarray] = {}
@@ -161,6 +249,31 @@ class WorldNode:
         """End the run after the current tick (from a signal handler, say); the run so far is kept."""
         self.stop_reason = self.stop_reason or reason
         self.events.push(None)  # wakes a wait for commands
+
+    def restore(self, recording: Recording) -> None:
+        """Take up the run a crashed world recorded: replay its ticks, expect the robots live at its last
+        tick (the others' bodies are obstacles) and keep its membership and fault events. Call before
+        ``run``, which then goes on from the next tick.
+
+        Raises:
+            ValueError: the recording's ticks are not 0, 1, 2, ... or its positions are not what this
+                scenario's steps give (another scenario).
+        """
+        ticks = len(recording.ticks)
+        if not np.array_equal(recording.ticks, np.arange(ticks)):
+            raise ValueError("the recording's ticks are not consecutive from 0")
+        for k in range(ticks):
+            if not np.array_equal(recording.positions[k], self.builder.positions):
+                raise ValueError(f"the recording's positions at tick {k} are not this scenario's")
+            monitor = {name: recording.monitor[name][k] for name in MONITOR_FIELDS}
+            extras = {name: values[k] for name, values in recording.extras.items()}
+            self.builder.add_step(recording.velocities[k], recording.active[k], monitor, extras)
+        self.tick = self.resumed_from = ticks
+        if ticks:
+            self.expected = recording.live[-1].astype(bool)
+        self.bodies = {int(j): np.array(self.builder.positions[j]) for j in np.flatnonzero(~self.expected)}
+        self.members.events = _logged(recording.logs, MEMBERSHIP_LOG)
+        self.fault_log = _logged(recording.logs, FAULT_LOG)
 
     async def run(self) -> WorldResult:
         """Serve the scenario, wait for the swarm, play every tick, stop the swarm; return the run."""
@@ -173,6 +286,7 @@ class WorldNode:
         start = time.monotonic()
         await self._join()
         joined = time.monotonic()
+        first = self.tick
         self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
         try:
             if self.options.mode == "lockstep":
@@ -189,10 +303,14 @@ class WorldNode:
             stats={name: s.as_dict() for name, s in self.stats.items()},
             robot_counters=self.robot_counters,
             wall_s=wall,
-            ticks_per_s=self.tick / wall if wall > 0 else float("nan"),
+            ticks_per_s=(self.tick - first) / wall if wall > 0 else float("nan"),
             join_s=joined - start,
             stop_reason=self.stop_reason or "horizon reached",
             tick_wall_s=[t - joined for t in self.tick_started],
+            faults=self.fault_log,
+            fault_counters=self.scheduled.counters() if self.scheduled is not None else {},
+            resumed_from=self.resumed_from,
+            states_resent=self.states_resent,
         )
 
     # --- membership and commands -----------------------------------------------------------------------
@@ -227,14 +345,15 @@ class WorldNode:
 
     def _membership(self, event: LivelinessEvent) -> None:
         robot = _robot_of(self.keys, event.key)
-        if not 0 <= robot < self.n or not self.members.apply(robot, event.alive, self.tick):
+        if not 0 <= robot < self.n:
             return
-        if event.alive:
-            self.bodies.pop(robot, None)
-        else:
+        change = self.members.apply(robot, event.alive, self.tick)
+        if change is None:
+            return
+        if not event.alive:
             self.bodies[robot] = np.array(self.builder.positions[robot])
             self.commands.pop(robot, None)
-        self._log(f"robot {robot} {'joined' if event.alive else 'left'} at tick {self.tick}")
+        self._log(json.dumps(change), name=MEMBERSHIP_LOG)
 
     async def _pump(self, timeout: float) -> None:
         if await self.events.wait(max(timeout, 0.0)):
@@ -242,15 +361,56 @@ class WorldNode:
                 self._handle(item)
 
     async def _join(self) -> None:
+        """Wait for the expected robots' tokens: every robot at the start (a robot missing at the join
+        timeout fails the run), the ones live at the last recorded tick after a resume (a robot missing
+        then is taken as gone)."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.join_timeout_s
-        while not self.members.live.all() and not self.stop_reason:
+        while (self.expected & ~self.members.present).any() and not self.stop_reason:
             remaining = deadline - loop.time()
             if remaining <= 0:
-                missing = np.flatnonzero(~self.members.live).tolist()
+                missing = np.flatnonzero(self.expected & ~self.members.present).tolist()
+                if self.resumed_from is not None:
+                    self._log(
+                        f"robots {missing} did not come back after the world's restart", level="warning"
+                    )
+                    self.bodies.update({j: np.array(self.builder.positions[j]) for j in missing})
+                    return
                 await self._stop_swarm("not every robot joined")
                 raise JoinTimeoutError(missing, self.options.join_timeout_s)
             await self._pump(remaining)
+
+    # --- faults ----------------------------------------------------------------------------------------
+
+    def _switch_faults(self) -> None:
+        """Switch the world's own message faults for this tick and log every fault that starts or ends."""
+        applied = set()
+        if self.scheduled is not None:
+            self.scheduled.advance(self.tick)
+            applied = {event.fault_id for event in self.scheduled.events}
+        logged = {(entry["fault_id"], entry["event"]) for entry in self.fault_log}
+        for event in self.fault_events:
+            for phase, at in (("start", event.start_s), ("end", event.end_s)):
+                due = at is not None and self.tick >= first_tick(at, self.scenario.dt)
+                if due and (event.fault_id, phase) not in logged:
+                    self._log_fault(event, phase, at, event.fault_id in applied)
+
+    def _log_fault(self, event: ScheduledFault, phase: str, at: float, applied: bool) -> None:
+        entry = {
+            "event": phase,
+            "fault_id": event.fault_id,
+            "fault": event.fault,
+            "entry": event.entry,
+            "robot_ids": list(event.robot_ids),
+            "world": event.world,
+            "scheduled_s": at,
+            "applied_here": applied,
+            "tick": self.tick,
+            "t": self.tick * self.scenario.dt,
+            "wall": time.time(),
+        }
+        self.fault_log.append(entry)
+        self._log(json.dumps(entry), level="warning" if phase == "start" else "info", name=FAULT_LOG)
 
     # --- the tick --------------------------------------------------------------------------------------
 
@@ -265,15 +425,21 @@ class WorldNode:
         return np.concatenate([sc.obstacle_centres, bodies]), radii + sc.safety_margin, radii
 
     def _announce(self) -> None:
-        """Tick k with its live mask, then each live robot's sensed state."""
+        """Admit the robots that came, switch the faults, then tick k with its live mask and each live
+        robot's sensed state."""
+        for robot in self.members.admit():
+            self.bodies.pop(int(robot), None)
+        self._switch_faults()
         self.tick_started.append(time.monotonic())
         t = self.tick * self.scenario.dt
+        self._tell_listeners()
         live = self.members.live.copy()
         self._put(self.keys.tick, Tick(tick=self.tick, t=t, live=live, stamp=time.time()), "tick")
         positions = self.builder.positions
         centres, d_o, radii = self._obstacles()
         sensed = sensed_obstacles(positions, centres, radii, self.scenario.sensing_range)
         neighbours = interaction_neighbours(positions, live, self.reach)
+        self.states = {}
         for i in np.flatnonzero(live):
             state = SensedState(
                 tick=self.tick,
@@ -285,13 +451,27 @@ class WorldNode:
                 goal=self.scenario.goal,
                 neighbours=np.flatnonzero(neighbours[i]),
             )
-            self._put(self.keys.state(int(i)), state, "state")
+            self.states[int(i)] = self._put(self.keys.state(int(i)), state, "state")
 
-    def _put(self, key: str, message, stream: str) -> None:
+    def _resend_states(self, robots: np.ndarray) -> None:
+        """The tick's state again to the robots of the mask ``robots``: the state or the command may have
+        been lost."""
+        for i in np.flatnonzero(robots).tolist():
+            self.transport.put(self.keys.state(i), self.states[i], "state")
+            self.stats["state"].sent += 1
+            self._record_protocol(self.keys.state(i), self.states[i])
+            self.states_resent += 1
+
+    def _tell_listeners(self) -> None:
+        for listener in self.tick_listeners:
+            listener(self.tick, self.tick * self.scenario.dt)
+
+    def _put(self, key: str, message, stream: str) -> bytes:
         payload = encode(message)
         self.transport.put(key, payload, stream)
         self.stats[stream].sent += 1
         self._record_protocol(key, payload)
+        return payload
 
     def _record_protocol(self, key: str, payload: bytes) -> None:
         for sink in self.protocol_sinks:
@@ -305,7 +485,11 @@ class WorldNode:
         return self.members.live & ~have
 
     def _integrate(self, zero_order_hold: bool) -> None:
-        """Apply the commands held for this tick (or the latest ones: zero-order hold) and record."""
+        """Apply the commands held for this tick (or the latest ones: zero-order hold) and record.
+
+        Recorded per robot: ``data_age``, the age of the oldest neighbour pose its command used, ticks;
+        ``command_age``, ticks since the tick the applied command answers (0 in lockstep).
+        """
         n, t = self.n, len(self.scenario.params.stack)
         u = np.zeros((n, 2))
         active = np.zeros((n, t), dtype=bool)
@@ -313,44 +497,63 @@ class WorldNode:
         for name in ("singular", "stalled", "saturated"):
             monitor[name] = np.zeros(n, dtype=bool)
         age = np.full(n, np.nan)
+        command_age = np.full(n, np.nan)
         heard = np.zeros(n, dtype=np.int64)
         applied = np.zeros(n, dtype=bool)
+        # Realtime commands give their data's age in simulated seconds; the record keeps ticks.
+        age_unit = self.scenario.dt if zero_order_hold else 1.0
         for i, c in self.commands.items():
             if not self.members.live[i] or (c.tick != self.tick and not zero_order_hold):
                 continue
             applied[i] = True
             u[i], active[i], heard[i] = c.velocity, c.active, c.neighbours_heard
-            age[i] = c.max_age if not zero_order_hold else self.tick - c.tick
+            age[i] = c.max_age / age_unit
+            command_age[i] = self.tick - c.tick
             for name in ("V", "independence", "singular", "stalled", "saturated"):
                 monitor[name][i] = getattr(c, name)
             monitor["sigma_o"][i] = np.nan if c.sigma_o is None else c.sigma_o
         live = self.members.live.copy()
         self.misses += int((live & ~applied).sum())
-        extras = {"live": live, "deadline_miss": live & ~applied, "data_age": age, "neighbours_heard": heard}
+        extras = {
+            "live": live,
+            "deadline_miss": live & ~applied,
+            "data_age": age,
+            "command_age": command_age,
+            "neighbours_heard": heard,
+        }
         positions_before = self.builder.positions
         self.builder.add_step(u, active, monitor, extras)
         self._record(positions_before, u, active, monitor, live, extras)
         self.tick += 1
 
     def _record(self, positions, u, active, monitor, live, extras) -> None:
-        """Hand the step to every sink; the obstacle set only when departures changed it."""
+        """Hand the step to every sink; the obstacle set only when departures or returns changed it."""
         geometry = {}
-        if len(self.bodies) != self.bodies_recorded:
+        bodies = tuple(sorted(self.bodies))
+        if bodies != self.bodies_recorded:
             centres, d_o, radii = self._obstacles()
             geometry = {"obstacles": centres, "d_o": d_o, "radii": radii}
-            self.bodies_recorded = len(self.bodies)
+            self.bodies_recorded = bodies
         t = self.tick * self.scenario.dt
         for sink in self.sinks:
             sink.write_tick(self.tick, t, positions, u, active, monitor, live=live, extras=extras, **geometry)
 
     async def _lockstep(self) -> None:
         loop = asyncio.get_running_loop()
+        first = self.tick
         while self.tick < self.scenario.steps and not self.stop_reason:
             self._announce()
-            budget = self.options.first_tick_deadline_s if self.tick == 0 else self.options.command_deadline_s
+            budget = (
+                self.options.first_tick_deadline_s if self.tick == first else self.options.command_deadline_s
+            )
             deadline = loop.time() + budget
-            while self._waiting_for().any() and loop.time() < deadline and not self.stop_reason:
-                await self._pump(deadline - loop.time())
+            retry = loop.time() + self.options.retransmit_s
+            while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
+                if loop.time() >= retry:
+                    self._resend_states(waiting)
+                    self._tell_listeners()
+                    retry = loop.time() + self.options.retransmit_s
+                await self._pump(min(deadline, retry) - loop.time())
             self._integrate(zero_order_hold=False)
             self._progress()
 
@@ -373,17 +576,17 @@ class WorldNode:
         self._put(self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control")
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.stop_timeout_s
-        while self.members.live.any() and loop.time() < deadline:
+        while self.members.present.any() and loop.time() < deadline:
             await self._pump(min(0.5, deadline - loop.time()))
-            if self.members.live.any():  # a stop sent before a late robot subscribed: say it again
+            if self.members.present.any():  # a stop sent before a late robot subscribed: say it again
                 self._put(
                     self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control"
                 )
 
-    def _log(self, text: str) -> None:
+    def _log(self, text: str, level: str = "info", name: str = "world") -> None:
         _LOG.info(text)
         for sink in self.sinks:
-            sink.log(self.tick * self.scenario.dt, text)
+            sink.log(self.tick * self.scenario.dt, text, level=level, name=name)
 
     def _progress(self, final: bool = False) -> None:
         if not self.options.progress:
@@ -402,6 +605,11 @@ class WorldNode:
             f"deadline misses {self.misses}"
         )
         print(line, end="\n" if final else "", file=sys.stderr, flush=True)
+
+
+def _logged(logs: Sequence[LogEntry], name: str) -> list[dict]:
+    """The JSON events a world logged under ``name``."""
+    return [json.loads(entry.text) for entry in logs if entry.name == name]
 
 
 def interaction_neighbours(positions: np.ndarray, live: np.ndarray, reach: float) -> np.ndarray:

@@ -1,0 +1,563 @@
+"""Faults applied inside the nodes, on the in-memory bus: message faults switched by tick, sensing and
+actuation faults around the control law (checked against the controller recomputed from the recorded
+positions), recovery from lost messages, partitions, a robot that rejoins, a world that crashes and
+resumes from its recording, realtime under faults; and the faults file, tick file and resume helpers."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import numpy as np
+import pytest
+
+from nsb_swarm.agent.node import AgentOptions, Alterations, RobotFaults, RobotNode, on_the_clock
+from nsb_swarm.deploy.processes import TickFile, copy_recording, resume_recording
+from nsb_swarm.deploy.schedule import (
+    BiasVelocityParams,
+    DownParams,
+    FaultEvent,
+    LieParams,
+    NoParams,
+    PoseNoiseParams,
+    ScheduleError,
+    StuckVelocityParams,
+    faults_from_json,
+    faults_to_json,
+    robot_events,
+    world_events,
+)
+from nsb_swarm.protocol.faults import (
+    CorruptSpec,
+    DelaySpec,
+    DropSpec,
+    DuplicateSpec,
+    FaultyTransport,
+    PartitionSpec,
+    ReorderSpec,
+    ScheduledFaults,
+    first_tick,
+    is_active,
+)
+from nsb_swarm.protocol.keys import Keys
+from nsb_swarm.protocol.memory_transport import MemoryBus, MemoryTransport
+from nsb_swarm.protocol.messages import Pose, SensedState, decode, encode
+from nsb_swarm.protocol.transport import TransportWrapper
+from nsb_swarm.world.node import Membership, WorldFaults, WorldNode, WorldOptions
+from nsb_swarm.world.recording import RunRecorder, read_recording
+from nsb_swarm.world.reference import per_robot_output, simulate
+from nsb_swarm.world.replay import record_run
+from nsb_swarm.world.scenario import load_case
+
+KEYS = Keys("nodes")
+ROBOTS = 4
+WORLD = WorldOptions(retransmit_s=0.01, first_tick_deadline_s=5.0, stop_timeout_s=2.0)
+"""Lockstep world options for the bus: retransmissions every 10 ms keep lossy runs quick."""
+
+
+def scenario(horizon: float = 6.0, **overrides):
+    """Case (a) with four robots over ``horizon`` seconds (dt = 0.1 s)."""
+    return load_case("a", overrides={"robots.count": ROBOTS, "run.horizon": horizon, **overrides})
+
+
+def event(fault, start, end, robots=(), params=None, world=False, entry=0) -> FaultEvent:
+    return FaultEvent(start, end, fault, tuple(robots), params or NoParams(), world=world, entry=entry)
+
+
+class Harness:
+    """A world and its robots on one memory bus, in this event loop; every transport is closed when its
+    node ends (what a process exit does), so tokens vanish as they would."""
+
+    def __init__(self, scenario, events=(), seed: int = 0, mode: str = "lockstep") -> None:
+        self.scenario = scenario
+        self.events = list(events)
+        self.seed = seed
+        self.mode = mode
+        self.bus = MemoryBus()
+        self.robots: dict[int, RobotNode] = {}
+        self.tasks: dict[int, asyncio.Task] = {}
+        self.killed: list[asyncio.Task] = []
+
+    def transport(self, robot_id: int | None, faulty: bool):
+        inner = MemoryTransport(self.bus, self.mode)
+        if not faulty:
+            return inner
+        entropy = [self.seed] if robot_id is None else [self.seed, robot_id]
+        return FaultyTransport(inner, robot_id, np.random.default_rng(entropy))
+
+    def world(self, options: WorldOptions = WORLD, **kwargs) -> WorldNode:
+        applied = tuple(world_events(self.events))
+        faults = WorldFaults(tuple(self.events), applied, self.seed)
+        transport = kwargs.pop("transport", None) or self.transport(None, bool(applied))
+        options = WorldOptions(**{**options.__dict__, "mode": self.mode})
+        return WorldNode(transport, KEYS, self.scenario, options, faults=faults, **kwargs)
+
+    def start_robot(self, i: int, **options) -> RobotNode:
+        faults = RobotFaults(tuple(robot_events(self.events, i)), self.seed)
+        transport = self.transport(i, bool(faults.message))
+        agent = AgentOptions(i, mode=self.mode, retransmit_s=0.01, **options)
+        node = self.robots[i] = RobotNode(transport, KEYS, agent, faults)
+        self.tasks[i] = asyncio.get_running_loop().create_task(self._run(node))
+        return node
+
+    def kill_robot(self, i: int) -> None:
+        """Its process ends: the token vanishes with the transport."""
+        del self.robots[i]
+        task = self.tasks.pop(i)
+        task.cancel()
+        self.killed.append(task)
+
+    @staticmethod
+    async def _run(node: RobotNode) -> None:
+        try:
+            await node.run()
+        except asyncio.CancelledError:
+            pass  # killed
+        finally:
+            node.transport.close()
+
+    async def play(self, world: WorldNode | None = None):
+        world = world or self.world()
+        for i in range(self.scenario.n_robots):
+            self.start_robot(i)
+        try:
+            result = await world.run()
+        finally:
+            world.transport.close()
+        await asyncio.gather(*self.tasks.values(), *self.killed)
+        return result
+
+
+def recomputed(scenario, positions: np.ndarray) -> np.ndarray:
+    """Every robot's command from ``positions`` (N, 2), as a robot process computes it with no fault."""
+    return per_robot_output(scenario, positions).u
+
+
+# --- the faults file and who applies what ------------------------------------------------------------
+
+
+def test_faults_file_round_trips_every_kind_of_parameter():
+    events = [
+        event("drop", 1.0, 5.0, [0, 1], DropSpec(p=0.2, streams=["pose", "state"])),
+        event(
+            "delay", 0.0, None, [], DelaySpec(mean_s=0.01, jitter_s=0.002, fifo=False), world=True, entry=1
+        ),
+        event("partition", 2.0, 3.0, [0, 1, 2, 3], PartitionSpec(groups=[[0, 1], [2, 3]]), entry=2),
+        event("lie", 1.0, None, [2], LieParams(offset=[40.0, -1.5]), entry=3),
+        event("restart", 4.0, 5.0, [1], DownParams(down_s=1.0), entry=4),
+        event("crash", 4.0, None, [3], entry=5),
+    ]
+    seed, back = faults_from_json(faults_to_json(events, 11))
+    assert seed == 11
+    assert back == events
+    assert json.loads(faults_to_json(events, 11))["events"][2]["params"]["groups"] == [[0, 1], [2, 3]]
+
+
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("not json", "JSON"),
+        ('{"seed": 1}', "faults"),
+        ('{"seed": -1, "events": []}', "seed"),
+        ('{"seed": 1, "events": [{"fault": "drop"}]}', "events[0]"),
+        (
+            '{"seed": 1, "events": [{"start_s": 1, "end_s": null, "fault": "drop", "robot_ids": [0], '
+            '"params": {"p": 1.5}, "world": false, "entry": 0}]}',
+            "events[0]",
+        ),
+        (
+            '{"seed": 1, "events": [{"start_s": 1, "end_s": null, "fault": "drip", "robot_ids": [0], '
+            '"params": {}, "world": false, "entry": 0}]}',
+            "events[0]",
+        ),
+    ],
+)
+def test_a_bad_faults_file_is_refused_saying_where(text, where):
+    with pytest.raises(ScheduleError) as caught:
+        faults_from_json(text, "faults.json")
+    assert caught.value.where == where and caught.value.file == "faults.json"
+
+
+def test_each_process_picks_the_events_it_applies():
+    drop = event("drop", 1.0, 2.0, [1, 2], DropSpec(p=0.1))
+    world_drop = event("drop", 1.0, 2.0, [], DropSpec(p=0.1), world=True, entry=1)
+    split = event("partition", 1.0, 2.0, [0, 1, 2, 3], PartitionSpec(groups=[[0, 1], [2, 3]]), entry=2)
+    lie = event("lie", 1.0, 2.0, [2], LieParams(offset=[1.0, 0.0]), entry=3)
+    crash = event("crash", 1.0, None, [2], entry=4)
+    events = [drop, world_drop, split, lie, crash]
+    assert robot_events(events, 2) == [drop, split, lie]
+    assert robot_events(events, 0) == [split]
+    assert world_events(events) == [world_drop, split]
+
+
+def test_a_fault_is_in_force_from_its_start_tick_up_to_its_end_tick():
+    assert first_tick(1.0, 0.1) == 10 and first_tick(0.3, 0.1) == 3 and first_tick(0.31, 0.1) == 4
+    window = event("drop", 1.0, 2.0, [0], DropSpec(p=0.1))
+    assert [k for k in range(30) if is_active(window, k, 0.1)] == list(range(10, 20))
+    assert is_active(event("lie", 0.0, None, [0], LieParams(offset=[1.0, 0.0])), 10**6, 0.1)
+
+
+def test_scheduled_faults_switch_by_tick_both_ways_and_keep_their_counts():
+    bus = MemoryBus()
+    sender = MemoryTransport(bus)
+    receiver = FaultyTransport(MemoryTransport(bus), 1, np.random.default_rng(0))
+    heard = []
+    receiver.subscribe_callback(KEYS.poses, heard.append)
+    scheduled = ScheduledFaults(receiver, [event("drop", 1.0, 2.0, [1], DropSpec(p=1.0))], dt=0.1)
+
+    def send(tick: int) -> None:
+        pose = Pose(robot_id=0, tick=tick, t=tick * 0.1, position=[0.0, 0.0], stamp=0.0)
+        sender.put(KEYS.pose(0), encode(pose), "pose")
+
+    for tick in (5, 10, 19, 20, 15, 25):  # back to 15: a resumed run switches the fault on again
+        started, ended = scheduled.advance(tick)
+        send(tick)
+    assert [decode(s.payload).tick for s in heard] == [5, 20, 25]
+    assert scheduled.counters()["fault.0-drop.pose.dropped"] == 3.0
+    with pytest.raises(TypeError):
+        ScheduledFaults(receiver, [event("lie", 1.0, 2.0, [1], LieParams(offset=[1.0, 0.0]))], dt=0.1)
+    receiver.close()
+    sender.close()
+
+
+async def test_query_replies_meet_the_faults_of_the_querier():
+    bus = MemoryBus()
+    server = MemoryTransport(bus)
+    server.serve(KEYS.pose(2), lambda: b"latched")
+    asker = FaultyTransport(MemoryTransport(bus), 0, np.random.default_rng(0))
+    assert [s.payload for s in await asker.query(KEYS.pose(2), 0.1)] == [b"latched"]
+    asker.activate("split", PartitionSpec(groups=[[0, 1], [2, 3]]))
+    assert await asker.query(KEYS.pose(2), 0.1) == []
+    asker.deactivate("split")
+    asker.activate("slow", DelaySpec(mean_s=0.05))
+    assert await asker.query(KEYS.pose(2), 0.1) == []  # a retimed reply comes too late for its query
+    assert asker.counters()["split"]["pose"]["dropped"] == 1
+    asker.close()
+    server.close()
+
+
+def test_a_node_with_message_faults_needs_a_faulty_transport():
+    faults = RobotFaults((event("drop", 1.0, 2.0, [0], DropSpec(p=0.1)),))
+    with MemoryTransport(MemoryBus()) as plain:
+        with pytest.raises(TypeError):
+            RobotNode(plain, KEYS, AgentOptions(0), faults)
+        with pytest.raises(TypeError):
+            WorldNode(plain, KEYS, scenario(), WORLD, faults=WorldFaults((), faults.events))
+    with pytest.raises(ValueError):
+        Alterations(faults.events, 0.1, np.random.default_rng(0))
+
+
+# --- lockstep under message faults -------------------------------------------------------------------
+
+
+async def test_lost_states_poses_and_commands_are_recovered_and_the_run_is_unchanged():
+    sc = scenario()
+    events = [
+        event("drop", 1.0, 5.0, range(ROBOTS), DropSpec(p=0.2, streams=["state", "pose"])),
+        event("drop", 1.0, 5.0, [], DropSpec(p=0.2, streams=["command"]), world=True, entry=1),
+    ]
+    result = await Harness(sc, events).play()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    assert not result.run.extras["deadline_miss"].any()
+    assert result.states_resent > 0
+    counters = result.robot_counters
+    lost = sum(c["fault.0-drop.pose.dropped"] + c["fault.0-drop.state.dropped"] for c in counters.values())
+    assert lost > 20
+    assert sum(c.get("node.commands_resent", 0) for c in counters.values()) > 0
+    assert [(f["event"], f["fault_id"], f["tick"]) for f in result.faults] == [
+        ("start", "0-drop", 10),
+        ("start", "1-drop", 10),
+        ("end", "0-drop", 50),
+        ("end", "1-drop", 50),
+    ]
+    assert [f["applied_here"] for f in result.faults] == [False, True, False, True]
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        DelaySpec(mean_s=0.003, jitter_s=0.002, streams=["pose", "state"]),
+        DuplicateSpec(p=0.3, streams=["pose", "state"]),
+        ReorderSpec(p=0.3, max_hold_s=0.01, streams="pose"),
+    ],
+    ids=["delay", "duplicate", "reorder"],
+)
+async def test_retimed_and_copied_messages_leave_the_lockstep_run_unchanged(spec):
+    sc = scenario(horizon=3.0)
+    kind = {DelaySpec: "delay", DuplicateSpec: "duplicate", ReorderSpec: "reorder"}[type(spec)]
+    result = await Harness(sc, [event(kind, 0.5, 2.5, range(ROBOTS), spec)]).play()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    counter = {"delay": "delayed", "duplicate": "duplicated", "reorder": "reordered"}[kind]
+    assert sum(c[f"fault.0-{kind}.pose.{counter}"] for c in result.robot_counters.values()) > 0
+
+
+async def test_truncated_payloads_are_counted_invalid_one_for_one():
+    sc = scenario(horizon=3.0)
+    events = [
+        event("corrupt", 0.5, 2.5, range(ROBOTS), CorruptSpec(p=0.3, mode="truncate", streams="state")),
+        event("corrupt", 0.5, 2.5, [], CorruptSpec(p=0.3, mode="truncate", streams="command"), True, 1),
+    ]
+    result = await Harness(sc, events).play()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    for counters in result.robot_counters.values():
+        assert counters["state.invalid"] == counters["fault.0-corrupt.state.corrupted"] > 0
+    assert (
+        result.stats["command"]["invalid"] == result.fault_counters["fault.1-corrupt.command.corrupted"] > 0
+    )
+
+
+async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody():
+    sc = scenario(horizon=2.0)
+    harness = Harness(sc)
+    forger = MemoryTransport(harness.bus)
+    # A flipped byte in the tick that still decodes: from the far future, on the clock of tick 10.
+    pose = Pose(robot_id=1, tick=9999, t=1.0, position=[0.0, 0.0], stamp=0.0)
+    state = SensedState(
+        9999, 1.0, 2, np.zeros(2), np.zeros((0, 2)), np.zeros(0), sc.goal, np.array([0, 1, 3])
+    )
+
+    def forge(tick: int, t: float) -> None:
+        if tick == 10:
+            forger.put(KEYS.pose(1), encode(pose), "pose")
+            forger.put(KEYS.state(2), encode(state), "state")
+
+    result = await harness.play(harness.world(tick_listeners=[forge]))
+    forger.close()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    counters = result.robot_counters
+    assert counters[0]["pose.invalid"] == counters[3]["pose.invalid"] == 1
+    assert counters[2]["state.invalid"] == 1
+    assert on_the_clock(100, 10.0, 0.1) and on_the_clock(3, 0.30000000000000004, 0.1)
+    assert not on_the_clock(101, 10.0, 0.1)
+
+
+async def test_a_partition_keeps_the_halves_apart_without_deadline_misses_then_heals():
+    sc = scenario(horizon=5.0)
+    split = PartitionSpec(groups=[[0, 1], [2, 3]])
+    result = await Harness(sc, [event("partition", 1.0, 3.0, range(ROBOTS), split)]).play()
+    extras = result.run.extras
+    assert not extras["deadline_miss"].any()
+    age = extras["data_age"]
+    assert np.all(age[:10] == 0) and np.all(age[30:] == 0)
+    assert np.array_equal(age[29], np.full(ROBOTS, 20.0))  # the other half's poses, frozen at tick 9
+    positions = result.run.positions
+    assert not np.array_equal(positions, simulate(sc).positions)
+    for counters in result.robot_counters.values():
+        assert counters["fault.0-partition.pose.dropped"] > 0
+
+
+# --- sensing and actuation faults --------------------------------------------------------------------
+
+
+async def test_alterations_wrap_the_control_law_exactly():
+    sc = scenario(horizon=5.0)
+    stuck, bias, offset = (0.5, -0.25), (0.3, 0.1), (40.0, 0.0)
+    events = [
+        event("pose_noise", 0.5, 1.5, [1], PoseNoiseParams(sigma_m=2.0), entry=0),
+        event("stuck_velocity", 2.0, 2.5, [2], StuckVelocityParams(velocity=stuck), entry=1),
+        event("bias_velocity", 3.0, 3.5, [3], BiasVelocityParams(bias=bias), entry=2),
+        event("lie", 4.0, None, [0], LieParams(offset=offset), entry=3),
+    ]
+    result = await Harness(sc, events, seed=3).play()
+    run = result.run
+    for k in range(run.steps):
+        plain = recomputed(sc, run.positions[k])
+        got = run.velocities[k]
+        if 5 <= k < 15:  # robot 1 believes (and tells) a noisy position
+            assert not np.array_equal(got[1], plain[1])
+        elif k >= 40:  # robot 0 lies: the others act on its false pose, it acts on the truth
+            told = run.positions[k].copy()
+            told[0] += offset
+            assert np.array_equal(got[1:], recomputed(sc, told)[1:])
+            assert np.array_equal(got[0], plain[0])
+        else:
+            expected = plain.copy()
+            if 20 <= k < 25:
+                expected[2] = stuck
+            if 30 <= k < 35:
+                expected[3] = plain[3] + np.array(bias)
+            assert np.array_equal(got, expected), k
+    counters = result.robot_counters
+    assert counters[1]["fault.0-pose_noise.altered"] == 10
+    assert counters[2]["fault.1-stuck_velocity.altered"] == 5
+    assert counters[3]["fault.2-bias_velocity.altered"] == 5
+    assert counters[0]["fault.3-lie.altered"] == 10
+
+
+async def test_the_same_seed_draws_the_same_noise():
+    sc = scenario(horizon=2.0)
+    noise = [event("pose_noise", 0.0, None, range(ROBOTS), PoseNoiseParams(sigma_m=1.0))]
+    runs = [(await Harness(sc, noise, seed=seed).play()).run.positions for seed in (5, 5, 6)]
+    assert np.array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])
+
+
+# --- membership: a robot that rejoins, a world that resumes ------------------------------------------
+
+
+def test_membership_lets_a_robot_go_at_once_and_come_back_at_the_next_tick():
+    members = Membership(3)
+    members.apply(0, True, 0)
+    members.apply(1, True, 0)
+    assert members.admit().tolist() == [0, 1]
+    assert members.apply(1, False, 4)["event"] == "left" and not members.live[1]
+    assert members.apply(1, True, 6)["event"] == "joined"
+    assert not members.live[1] and members.present[1]
+    assert members.apply(1, True, 6) is None
+    assert members.admit().tolist() == [1] and members.live[1]
+
+
+async def test_a_robot_that_restarts_rejoins_where_its_body_stood(tmp_path):
+    sc = scenario(horizon=4.0)
+    harness = Harness(sc)
+    victim, down, back = 2, 10, 20
+
+    def nemesis(tick: int, t: float) -> None:
+        if tick == down and victim in harness.robots:
+            harness.kill_robot(victim)
+        elif tick == back and victim not in harness.robots:
+            harness.start_robot(victim)
+
+    with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as recorder:
+        result = await harness.play(harness.world(sinks=(recorder,), tick_listeners=[nemesis]))
+    run, live = result.run, result.run.extras["live"]
+    gone = np.flatnonzero(~live[:, victim])
+    assert gone.tolist() == list(range(down, back + 1))  # it came back during tick 20: live from 21
+    assert live[back + 1 :].all() and not run.extras["deadline_miss"].any()
+    assert np.all(run.positions[down : back + 2, victim] == run.positions[down, victim])
+    assert not np.array_equal(run.positions[-1, victim], run.positions[down, victim])
+    assert [e["event"] for e in result.membership if e["robot"] == victim][:3] == ["joined", "left", "joined"]
+    assert run.extras["neighbours_heard"][down + 1, 0] == ROBOTS - 2
+    assert run.extras["neighbours_heard"][-1, 0] == ROBOTS - 1
+    # its body was an obstacle for the others from the tick it went, and no more from the tick it came
+    sets = read_recording(tmp_path / "run.mcap").obstacles
+    assert [(o.tick, len(o.centres)) for o in sets] == [(0, 8), (down, 9), (back + 1, 8)]
+    assert np.array_equal(sets[1].centres[-1], run.positions[down, victim])
+
+
+class Crashable(TransportWrapper):
+    """A transport that can die on the spot: its tokens vanish and everything it sends goes nowhere."""
+
+    dead = False
+
+    def crash(self) -> None:
+        self.dead = True
+        self.inner.close()
+
+    def put(self, key, payload, stream):
+        if not self.dead:
+            self.inner.put(key, payload, stream)
+
+
+class CrashableSink:
+    """A recorder whose process dies: nothing written after ``crash`` reaches the file."""
+
+    def __init__(self, recorder: RunRecorder) -> None:
+        self.recorder, self.dead = recorder, False
+
+    def write_tick(self, *args, **kwargs) -> None:
+        if not self.dead:
+            self.recorder.write_tick(*args, **kwargs)
+
+    def log(self, *args, **kwargs) -> None:
+        if not self.dead:
+            self.recorder.log(*args, **kwargs)
+
+
+async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchanged(tmp_path):
+    sc = scenario(horizon=4.0)
+    events = [event("drop", 1.0, 3.0, [], DropSpec(p=0.1, streams="command"), world=True)]
+    harness = Harness(sc, events)
+    crashed = Crashable(MemoryTransport(harness.bus))
+    transport = FaultyTransport(crashed, None, np.random.default_rng([0]))
+    recorder = RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack, flush_interval_s=0.0)
+    sink = CrashableSink(recorder)
+
+    def crash(tick: int, t: float) -> None:
+        if tick == 25 and not sink.dead:
+            sink.dead = True
+            crashed.crash()
+            first.request_stop("crashed")
+
+    options = WorldOptions(retransmit_s=0.01, stop_timeout_s=0.1)
+    first = harness.world(options, transport=transport, sinks=(sink,), tick_listeners=(crash,))
+    for i in range(ROBOTS):
+        harness.start_robot(i)
+    await first.run()
+    recorder.close()
+    await asyncio.sleep(0.05)
+
+    recording = resume_recording(tmp_path)
+    assert (tmp_path / "run.1.mcap").exists() and recording.ticks.tolist() == list(range(25))
+    with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as again:
+        copy_recording(recording, again)
+        second = harness.world(sinks=(again,))
+        second.restore(recording)
+        result = await second.run()
+        second.transport.close()
+    await asyncio.gather(*harness.tasks.values())
+
+    assert result.resumed_from == 25
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    final = read_recording(tmp_path / "run.mcap")
+    assert final.ticks.tolist() == list(range(sc.steps))
+    assert np.array_equal(final.positions, result.run.positions[:-1])
+    assert [(f["event"], f["tick"]) for f in result.faults] == [("start", 10), ("end", 30)]
+    assert [e["event"] for e in result.membership] == ["joined"] * ROBOTS * 2 + ["left"] * ROBOTS
+    assert all(node.counts["world_returns"] == 1 for node in harness.robots.values())
+
+
+async def test_restore_refuses_a_recording_of_another_scenario(tmp_path):
+    result = await Harness(scenario(horizon=0.5)).play()
+    path = tmp_path / "other.mcap"
+    record_run(result.run, path)
+    other = Harness(scenario(horizon=0.5, **{"run.seed": 9})).world()
+    with pytest.raises(ValueError, match="not this scenario's"):
+        other.restore(read_recording(path))
+    other.transport.close()
+
+
+# --- realtime -----------------------------------------------------------------------------------------
+
+
+async def test_realtime_under_loss_holds_the_last_command_and_records_the_ages():
+    sc = scenario(horizon=3.0)
+    events = [event("drop", 0.5, None, range(ROBOTS), DropSpec(p=0.5, streams=["pose", "state"]))]
+    harness = Harness(sc, events, mode="realtime")
+    result = await harness.play(harness.world(WorldOptions(realtime_factor=10.0, stop_timeout_s=2.0)))
+    extras = result.run.extras
+    assert result.run.steps == sc.steps
+    held = extras["command_age"][10:]
+    assert np.nanmax(held) >= 1  # a lost state leaves the robot's previous command in force
+    assert np.nanmax(extras["data_age"][10:]) > 0  # a lost pose leaves an older one in use
+    assert np.all(np.isfinite(extras["command_age"][5:]))
+
+
+# --- the process shells' helpers ---------------------------------------------------------------------
+
+
+def test_the_tick_file_is_replaced_whole_and_at_most_every_period(tmp_path):
+    clock = iter([0.0, 0.005, 0.005, 0.03, 0.031])
+    path = tmp_path / "tick.json"
+    tick_file = TickFile(path, min_period_s=0.02, clock=lambda: next(clock))
+    tick_file(0, 0.0)
+    tick_file(1, 0.1)  # 5 ms later: skipped
+    tick_file(1, 0.1)
+    assert json.loads(path.read_text())["tick"] == 0
+    tick_file(2, 0.2)  # 30 ms after the last write
+    tick_file(2, 0.2)  # the same tick is not written again
+    written = json.loads(path.read_text())
+    assert (written["tick"], written["t"]) == (2, 0.2) and math.isfinite(written["wall"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tick.json"]
+
+
+def test_resume_recording_keeps_each_crashed_file_under_the_next_free_name(tmp_path):
+    sc = scenario(horizon=0.3)
+    for k in (1, 2):
+        with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as recorder:
+            recorder.log(0.0, f"crash {k}")
+        assert resume_recording(tmp_path).logs[0].text == f"crash {k}"
+        assert (tmp_path / f"run.{k}.mcap").exists() and not (tmp_path / "run.mcap").exists()
+    with pytest.raises(FileNotFoundError):
+        resume_recording(tmp_path)
