@@ -145,6 +145,13 @@ def add_parsers(subparsers: Any) -> None:
         metavar="S",
         help="Zenoh transport lease of every process: a hung process is noticed after it, s",
     )
+    launch.add_argument(
+        "--pose-deadline",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s (default 2)",
+    )
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     _add_live(launch)
@@ -349,6 +356,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
         str(args.retransmit),
     ]
     agent_args = ["--clock", args.mode, "--retransmit", str(args.retransmit)]
+    agent_args += ["--pose-deadline", str(args.pose_deadline)]
     if args.faults:
         world_args += ["--faults", args.faults]
         agent_args += ["--faults", args.faults]

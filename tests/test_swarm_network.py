@@ -29,6 +29,10 @@ from nsb_swarm.protocol.messages import Command, Pose, encode
 
 pytestmark = pytest.mark.network
 
+TOLERANT = ["--lease", "5", "--deadline", "10", "--pose-deadline", "10"]
+"""Timing for the tests of determinism: on a loaded machine a starved process must not drop out of the
+swarm or miss a deadline, which would (rightly) change the run; these tests check the numbers, not speed."""
+
 SMALL = ["robots.count=9"]
 """A 9-robot variant of case (a) for the fault tests: same layout rules and gains, fewer messages."""
 
@@ -42,7 +46,7 @@ def _overrides(settings: list[str]) -> dict:
 @pytest.mark.timeout(420)
 def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
     """Fig. 2(a), 21 robot processes and a world, peer topology, to the horizon: identical trajectory."""
-    with launched(launch_argv(tmp_path, "a")) as proc:
+    with launched(launch_argv(tmp_path, "a", extra=TOLERANT)) as proc:
         code, err = finish(proc, 400)
     assert code == 0, err
     got = trajectory(tmp_path)
@@ -55,7 +59,7 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
 def test_lockstep_case_a_equals_reference_bit_for_bit_router(tmp_path):
     """The same through one router process (every session a client), over the first 40 s of the run."""
     settings = ["run.horizon=40.0"]
-    with launched(launch_argv(tmp_path, "a", settings, ["--topology", "router"])) as proc:
+    with launched(launch_argv(tmp_path, "a", settings, ["--topology", "router", *TOLERANT])) as proc:
         code, err = finish(proc, 280)
     assert code == 0, err
     got = trajectory(tmp_path)["positions"]
@@ -165,7 +169,7 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
 @pytest.mark.timeout(240)
 def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_path):
     settings = [*SMALL, "run.horizon=30.0"]
-    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+    with launched(launch_argv(tmp_path, "a", settings, TOLERANT)) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
         keys = Keys(manifest["run_id"])
         conf = zenoh_config(connect=[manifest["endpoint"]], multicast=False, lease_s=1.0)
@@ -197,7 +201,7 @@ COMPACT = [
 @pytest.mark.timeout(300)
 def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path):
     settings = [*COMPACT, "run.horizon=30.0"]
-    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+    with launched(launch_argv(tmp_path, "a", settings, TOLERANT)) as proc:
         code, err = finish(proc, 280)
     assert code == 0, err
     assert np.array_equal(trajectory(tmp_path)["positions"], reference_positions("a", _overrides(settings)))
@@ -213,7 +217,7 @@ def test_recording_of_a_sigkilled_world_holds_every_tick_up_to_the_last_flush(tm
     from nsb_swarm.world.recording import read_recording
 
     settings = [*SMALL, "run.horizon=60.0"]
-    with launched(launch_argv(tmp_path, "a", settings)) as proc:
+    with launched(launch_argv(tmp_path, "a", settings, TOLERANT)) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
         time.sleep(4.0)
         os.kill(manifest["pids"]["world"], signal.SIGKILL)
