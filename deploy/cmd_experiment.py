@@ -79,6 +79,15 @@ def add_parsers(subparsers: Any) -> None:
         help="run nothing: rebuild DIR/report.json and DIR/report.png from the runs already in DIR",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
+    parser.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        metavar="PORT",
+        help="serve each faulty run, as it runs, to Foxglove over WebSocket on 127.0.0.1:PORT "
+        "(default 8765; needs --jobs 1)",
+    )
     parser.set_defaults(func=run_experiment_command)
 
 
@@ -91,9 +100,16 @@ def run_experiment_command(args: argparse.Namespace) -> int:
     if (args.seeds is not None and args.seeds < 1) or args.jobs < 1:
         print("nsb-swarm experiment: --seeds and --jobs must be at least 1", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.live is not None and args.jobs > 1:
+        print("nsb-swarm experiment: --live serves one run at a time: use it with --jobs 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
     started = time.monotonic()
     options = RunOptions(
-        lease_s=args.lease, deadline_s=args.deadline, stall_s=args.stall, timeout_s=args.timeout
+        lease_s=args.lease,
+        deadline_s=args.deadline,
+        stall_s=args.stall,
+        timeout_s=args.timeout,
+        live_port=args.live,
     )
     progress = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:

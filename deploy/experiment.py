@@ -56,6 +56,7 @@ class RunOptions:
         stall_s: a run whose world reports no new tick for this long is stopped as stalled, s.
         timeout_s: a run still going after this long is stopped (None: no limit but the stall), s.
         robot_exit_s: after the world ends, how long the robots get to exit on their own, s.
+        live_port: serve each faulty run, as it runs, to Foxglove on ws://127.0.0.1:<port> (None: off).
     """
 
     lease_s: float = 1.5
@@ -64,6 +65,7 @@ class RunOptions:
     stall_s: float = 60.0
     timeout_s: float | None = None
     robot_exit_s: float = 10.0
+    live_port: int | None = None
 
 
 @dataclass(frozen=True)
@@ -331,6 +333,8 @@ def _world_args(spec: RunSpec, tick_file: Path, faults_file: Path | None) -> lis
     o = spec.options
     args = ["--out", str(spec.out), "--clock", "lockstep", "--join-timeout", str(o.join_timeout_s)]
     args += ["--deadline", str(o.deadline_s), "--tick-file", str(tick_file)]
+    if o.live_port is not None and spec.kind == "faulty":
+        args += ["--live", str(o.live_port)]
     return args + (["--faults", str(faults_file)] if faults_file else [])
 
 
