@@ -40,6 +40,7 @@ import numpy as np
 
 from nsb_swarm.agent.controller import ControlOutput, robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
+from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultSpec, FaultyTransport, ScheduledFault, ScheduledFaults, is_active
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.messages import (
@@ -181,6 +182,27 @@ class Alterations:
         return found
 
 
+class TickPeriod:
+    """How long ticks take here, to time retries: a retry sooner than twice the usual tick would only
+    add traffic to a swarm that is merely slow (a big swarm on a busy machine), not one that lost data."""
+
+    def __init__(self, clock=time.monotonic) -> None:
+        self.clock = clock
+        self.last: float | None = None
+        self.period = 0.0
+
+    def start_tick(self) -> None:
+        """Note the start of a tick; the period is a running mean of the last few intervals."""
+        now = self.clock()
+        if self.last is not None:
+            self.period = 0.8 * self.period + 0.2 * (now - self.last) if self.period else now - self.last
+        self.last = now
+
+    def retry_interval(self, floor_s: float) -> float:
+        """The first retry's delay: twice the usual tick, within [floor_s, 10 floor_s], seconds."""
+        return retry_delay(floor_s, self.period)
+
+
 class NeighbourTable:
     """The swarm as one robot knows it: the freshest pose of every robot, its tick and its time."""
 
@@ -311,6 +333,7 @@ class RobotNode:
         self.world_gone_since: float | None = None
         self.state: SensedState | None = None
         self.done = -1
+        self.tick_period = TickPeriod()
         self.epoch = 0
         self.last_pose: bytes | None = None
         self.last_command: bytes | None = None
@@ -478,6 +501,7 @@ class RobotNode:
                 await self._next_events(timeout=1.0)
                 continue
             epoch = self.epoch
+            self.tick_period.start_tick()
             added = self._begin_tick(state)
             if self.options.mode == "lockstep":
                 await self._await_poses(state, asked=added)
@@ -512,7 +536,8 @@ class RobotNode:
         deadline = loop.time() + self.options.pose_deadline_s
         if asked:
             await self._ask_for_poses(asked)  # new subscriptions may have missed this tick's poses
-        next_retry = loop.time() + self.options.retransmit_s
+        retries = 0
+        next_retry = loop.time() + self.tick_period.retry_interval(self.options.retransmit_s)
         while (missing := self._missing(state)).size and not self.stopping.is_set():
             now = loop.time()
             if self.state is not state:
@@ -523,7 +548,10 @@ class RobotNode:
             if now >= next_retry:
                 self._publish_pose(state)
                 await self._ask_for_poses(missing.tolist())
-                next_retry = loop.time() + self.options.retransmit_s
+                retries += 1  # back off: in a big swarm a slow tick must not become a storm of queries
+                next_retry = loop.time() + retry_delay(
+                    self.options.retransmit_s, self.tick_period.period, retries
+                )
             await self._next_events(timeout=min(deadline, next_retry) - loop.time())
 
     def _missing(self, state: SensedState) -> np.ndarray:

@@ -232,3 +232,9 @@ def stream_qos(mode: str, stream: str) -> StreamQoS:
     if stream not in QOS[mode]:
         raise ValueError(f"unknown stream {stream!r}; streams are {', '.join(STREAMS)}")
     return QOS[mode][stream]
+
+
+def retry_delay(floor_s: float, usual_s: float, retries: int = 0) -> float:
+    """Delay before a retry, seconds: twice the usual tick ``usual_s``, doubled with every retry already
+    made, never below ``floor_s`` nor above 10 ``floor_s`` (so a lost message still costs little)."""
+    return min(max(floor_s, 2.0 * usual_s) * 2.0**retries, 10.0 * floor_s)

@@ -129,7 +129,8 @@ class ZenohTransport(Transport):
         def on_reply(reply: zenoh.Reply) -> None:
             sample = reply.ok
             if sample is None:
-                _LOG.warning("query %s: error reply %r", selector, reply.err.payload.to_bytes())
+                # a queryable that has nothing yet, or answers after the timeout: the caller retries
+                _LOG.debug("query %s: error reply %r", selector, reply.err.payload.to_bytes())
             else:
                 replies.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
 

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nsb_swarm.protocol.bridge import Inbox
+from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultyTransport, ScheduledFault, ScheduledFaults, first_tick
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.messages import (
@@ -241,6 +242,7 @@ class WorldNode:
         self.tick = 0
         self.resumed_from: int | None = None
         self.misses = 0
+        self.tick_time = 0.0
         self.tick_started: list[float] = []
         self.bodies: dict[int, np.ndarray] = {}
         self.stop_reason = ""
@@ -547,15 +549,20 @@ class WorldNode:
                 self.options.first_tick_deadline_s if self.tick == first else self.options.command_deadline_s
             )
             deadline = loop.time() + budget
-            retry = loop.time() + self.options.retransmit_s
+            retries = 0
+            retry = loop.time() + retry_delay(self.options.retransmit_s, self.tick_time)
             while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
                     self._resend_states(waiting)
                     self._tell_listeners()
-                    retry = loop.time() + self.options.retransmit_s
+                    retries += 1  # back off: a slow tick must not turn into a storm of re-sends
+                    retry = loop.time() + retry_delay(self.options.retransmit_s, self.tick_time, retries)
                 await self._pump(min(deadline, retry) - loop.time())
             self._integrate(zero_order_hold=False)
             self._progress()
+            if not retries:  # the usual tick, so that re-sends start when a tick is late, not merely slow
+                took = loop.time() - (deadline - budget)
+                self.tick_time = 0.8 * self.tick_time + 0.2 * took if self.tick_time else took
 
     async def _realtime(self) -> None:
         loop = asyncio.get_running_loop()
