@@ -347,19 +347,29 @@ def run(args) -> int:
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     for n in args.robots:
         ticks = args.ticks or max(60, int(6000 / n))
-        row = {"ticks": ticks}
-        row["raw"] = bench_raw(n, ticks, args.warmup)
-        row["swarm"] = bench_lockstep(n, ticks, args.warmup, args.topology)
-        row["ratio"] = row["swarm"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
-        print(_row(n, row), flush=True)
-        if args.compact:
-            row["compact"] = bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
-            row["compact_ratio"] = row["compact"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
-            print(_compact_row(n, row), flush=True)
-        results["sizes"][str(n)] = row
-    Path(args.out).write_text(json.dumps(results, indent=2))
+        try:
+            results["sizes"][str(n)] = _measure_size(n, ticks, args)
+        except (TimeoutError, RuntimeError, OSError, queue.Empty) as error:
+            # a size that cannot be measured here is reported as such, and the others still are
+            results["sizes"][str(n)] = {"ticks": ticks, "error": f"{type(error).__name__}: {error}"}
+            print(f"N={n:4d}  not measured: {type(error).__name__}: {error}", flush=True)
+        Path(args.out).write_text(json.dumps(results, indent=2))  # after every size: nothing is lost
     print(f"wrote {args.out}")
     return 0
+
+
+def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
+    """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
+    row: dict[str, Any] = {"ticks": ticks}
+    row["raw"] = bench_raw(n, ticks, args.warmup)
+    row["swarm"] = bench_lockstep(n, ticks, args.warmup, args.topology)
+    row["ratio"] = row["swarm"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+    print(_row(n, row), flush=True)
+    if args.compact:
+        row["compact"] = bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
+        row["compact_ratio"] = row["compact"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+        print(_compact_row(n, row), flush=True)
+    return row
 
 
 def _row(n: int, row: dict) -> str:
