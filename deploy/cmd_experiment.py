@@ -8,6 +8,8 @@ import sys
 import time
 from typing import Any
 
+from nsb_swarm.deploy.cmd_swarm import add_live_argument
+
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 EXIT_NOT_RUN = 4
@@ -79,15 +81,7 @@ def add_parsers(subparsers: Any) -> None:
         help="run nothing: rebuild DIR/report.json and DIR/report.png from the runs already in DIR",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
-    parser.add_argument(
-        "--live",
-        type=int,
-        nargs="?",
-        const=8765,
-        metavar="PORT",
-        help="serve each faulty run, as it runs, to Foxglove over WebSocket on 127.0.0.1:PORT "
-        "(default 8765; needs --jobs 1)",
-    )
+    add_live_argument(parser, "each faulty run, as it runs (needs --jobs 1),")
     parser.set_defaults(func=run_experiment_command)
 
 

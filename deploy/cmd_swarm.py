@@ -81,7 +81,7 @@ def add_parsers(subparsers: Any) -> None:
     world.add_argument("--out", metavar="DIR", help="run directory to write at the end")
     _add_world_timing(world, "send the state again to each robot whose command has not come")
     world.add_argument("--progress", action="store_true", help="show tick, live robots, robots arrived")
-    _add_live(world)
+    add_live_argument(world)
     _add_faults(
         world, "the message faults that target the world; every fault is logged as it starts and ends"
     )
@@ -154,19 +154,20 @@ def add_parsers(subparsers: Any) -> None:
     )
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
-    _add_live(launch)
+    add_live_argument(launch)
     _add_faults(launch, "given to the world and every robot (process faults are not applied by launch)")
     launch.set_defaults(func=run_launch_command)
 
 
-def _add_live(parser: argparse.ArgumentParser) -> None:
+def add_live_argument(parser: argparse.ArgumentParser, what: str = "the running swarm") -> None:
+    """``--live [PORT]``: serve ``what`` to Foxglove over WebSocket on 127.0.0.1 (default port 8765)."""
     parser.add_argument(
         "--live",
         type=int,
         nargs="?",
         const=8765,
         metavar="PORT",
-        help="serve the running swarm to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765)",
+        help=f"serve {what} to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765)",
     )
 
 
