@@ -31,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -42,7 +43,7 @@ from nsb_swarm.agent.controller import ControlOutput, robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
 from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultSpec, FaultyTransport, ScheduledFault, ScheduledFaults, is_active
-from nsb_swarm.protocol.keys import Keys
+from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
     Command,
     Control,
@@ -275,12 +276,15 @@ def command_from(
 class PoseSubscriptions:
     """Which pose keys a robot listens to: the swarm-wide wildcard, or one key per listed neighbour."""
 
-    def __init__(self, transport: Transport, keys: Keys, sink, per_neighbour: bool) -> None:
+    def __init__(self, transport: Transport, keys: Keys, sink, per_neighbour: bool, own: int) -> None:
+        """Listen on ``transport`` for the run's ``keys``, passing samples to ``sink`` (never robot
+        ``own``'s: the swarm-wide wildcard would also hear this robot's own pose)."""
         self.transport, self.keys, self.sink = transport, keys, sink
         self.per_neighbour = per_neighbour
         self.handles: dict[int, Handle] = {}
         if not per_neighbour:
-            transport.subscribe_callback(keys.poses, sink)
+            own_key = keys.pose(own)
+            transport.subscribe_callback(keys.poses, lambda sample: sample.key == own_key or sink(sample))
 
     def follow(self, neighbours: np.ndarray) -> list[int]:
         """Listen to exactly ``neighbours`` (per-neighbour mode); returns the ids newly subscribed."""
@@ -324,6 +328,8 @@ class RobotNode:
         self.keys = keys
         self.options = options
         self.i = options.robot_id
+        self.state_key = keys.state(self.i)
+        self.robot_of = RobotIds(keys)
         self.faults = faults
         self.stats = {name: StreamStats(name) for name in ("state", "pose", "control", "command")}
         self.counts: Counter[str] = Counter()
@@ -354,8 +360,11 @@ class RobotNode:
         self.unreachable = np.zeros(self.n, dtype=bool)
         self._arm_faults(self.scenario.dt)
         per_neighbour = math.isfinite(interaction_reach(self.scenario))
-        self.poses = PoseSubscriptions(self.transport, self.keys, self.events.push, per_neighbour)
-        for keyexpr in (self.keys.state(self.i), self.keys.control):
+        # Poses are batched: the loop wakes once the poses it waits for are in, not once per pose.
+        self.poses = PoseSubscriptions(
+            self.transport, self.keys, self.events.push_batched, per_neighbour, own=self.i
+        )
+        for keyexpr in (self.state_key, self.keys.control):
             self.transport.subscribe_callback(keyexpr, self.events.push)
         self.transport.serve(self.keys.pose(self.i), lambda: self.last_pose)
         for keyexpr in (self.keys.world_alive, self.keys.robots_alive):
@@ -420,7 +429,7 @@ class RobotNode:
             control = self.stats["control"].decode_or_count(item.payload, Control, key=item.key)
             if control is not None and control.kind == "stop":
                 self.stop(f"stopped by the world: {control.reason}")
-        elif item.key == self.keys.state(self.i):
+        elif item.key == self.state_key:
             self._handle_state(item)
         else:
             self._handle_pose(item)
@@ -428,7 +437,7 @@ class RobotNode:
     def _token(self, event: LivelinessEvent) -> None:
         """The world's token (gone: wait for it; back: start over) or a robot's (gone: do not wait for it)."""
         if event.key != self.keys.world_alive:
-            robot = _robot_of(self.keys, event.key)
+            robot = self.robot_of(event.key)
             if 0 <= robot < self.n:
                 self.unreachable[robot] = not event.alive
         elif not event.alive:
@@ -472,7 +481,7 @@ class RobotNode:
             self.counts["commands_resent"] += 1
 
     def _handle_pose(self, item: Sample) -> None:
-        robot = _robot_of(self.keys, item.key)
+        robot = self.robot_of(item.key)
         if robot == self.i:
             return  # our own pose, heard through the swarm-wide subscription
         pose = self._decode_timed("pose", item, Pose, robot)
@@ -483,9 +492,11 @@ class RobotNode:
         for item in self.events.drain():
             self._handle(item)
 
-    async def _next_events(self, timeout: float) -> None:
-        """Wait for events (at most ``timeout`` s) and fold them all in."""
-        if not await self.events.wait(max(timeout, 0.0)) and self.events.closed:
+    async def _next_events(self, timeout: float, poses: int | None = None) -> None:
+        """Wait (at most ``timeout`` s) for an event other than a pose, or for ``poses`` poses (None: any
+        number; poses alone then do not end the wait), and fold in everything queued."""
+        quorum = sys.maxsize if poses is None else poses
+        if not await self.events.wait(max(timeout, 0.0), quorum) and self.events.closed:
             raise InboxClosedError
         self._drain()
         gone = self.world_gone_since
@@ -552,7 +563,7 @@ class RobotNode:
                 next_retry = loop.time() + retry_delay(
                     self.options.retransmit_s, self.tick_period.period, retries
                 )
-            await self._next_events(timeout=min(deadline, next_retry) - loop.time())
+            await self._next_events(timeout=min(deadline, next_retry) - loop.time(), poses=missing.size)
 
     def _missing(self, state: SensedState) -> np.ndarray:
         reachable = state.neighbours[~self.unreachable[state.neighbours]]
@@ -588,10 +599,3 @@ class RobotNode:
         self.last_command = encode(command)
         self.transport.put(self.keys.command(self.i), self.last_command, "command")
         self.stats["command"].sent += 1
-
-
-def _robot_of(keys: Keys, key: str) -> int:
-    try:
-        return keys.robot_id(key)
-    except ValueError:
-        return -1

@@ -1,9 +1,10 @@
-"""The bridge from Zenoh's callback threads to asyncio: a deque that wakes the loop once per burst.
+"""The bridge from Zenoh's callback threads to asyncio: a deque that wakes the loop only when it must.
 
 Zenoh has no asyncio API; its callbacks run on its own threads and must not block. One
 ``call_soon_threadsafe`` per sample caps a process at a fraction of what Zenoh delivers, so the callback
-only appends to a deque, and the loop is woken only when the deque goes from empty to non-empty while
-no wake-up is already pending.
+only appends to a deque, and the loop is woken only when a waiter has reason to run: an *urgent* item came
+(the default), or as many *batched* items as the waiter asked for (its quorum) are queued. A robot that
+waits for the poses of its M neighbours asks for a quorum of M and is woken once, not once per pose.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class Inbox(Generic[T]):
     the inbox is closed and empty.
 
     Attributes:
-        wakeups: how many times a push woke the event loop.
+        wakeups: how many times a push (or ``close``) woke a waiter.
         overflowed: items discarded because ``maxlen`` items were already queued (oldest first).
         discarded: items pushed after ``close`` (ignored).
     """
@@ -46,7 +47,9 @@ class Inbox(Generic[T]):
         self._items: deque[T] = deque(maxlen=maxlen)
         self._lock = threading.Lock()
         self._loop = loop if loop is not None else _running_loop()
-        self._ready = asyncio.Event()
+        self._waiter: asyncio.Future | None = None
+        self._quorum = 1
+        self._urgent = False
         self._wake_pending = False
         self._closed = False
         self._close_callbacks: list[Callable[[], None]] = []
@@ -62,25 +65,34 @@ class Inbox(Generic[T]):
         """Whether ``close`` has been called."""
         return self._closed
 
-    def push(self, item: T) -> None:
-        """Queue ``item``; safe from any thread, never blocks, never raises (even if the loop is closed)."""
+    def push(self, item: T, urgent: bool = True) -> None:
+        """Queue ``item``; safe from any thread, never blocks, never raises (even if the loop is closed).
+
+        Args:
+            urgent: wake a waiter at once; False: only once its quorum of items is queued.
+        """
         with self._lock:
             if self._closed:
                 self.discarded += 1
                 return
-            was_empty = not self._items
             if len(self._items) == self._items.maxlen:
                 self.overflowed += 1
             self._items.append(item)
-            loop = self._claim_wake() if was_empty else None
+            self._urgent = self._urgent or urgent
+            loop = self._claim_wake() if self._satisfied() else None
         if loop is not None:
             call_soon_safe(loop, self._wake)
+
+    def push_batched(self, item: T) -> None:
+        """``push(item, urgent=False)``, as a one-argument callback."""
+        self.push(item, urgent=False)
 
     def drain(self) -> list[T]:
         """Everything queued, oldest first, without waiting."""
         with self._lock:
             items = list(self._items)
             self._items.clear()
+            self._urgent = False
         return items
 
     async def get(self) -> T:
@@ -92,34 +104,42 @@ class Inbox(Generic[T]):
         while True:
             with self._lock:
                 if self._items:
-                    return self._items.popleft()
+                    item = self._items.popleft()
+                    self._urgent = self._urgent and bool(self._items)
+                    return item
                 if self._closed:
                     raise InboxClosedError
-                self._arm()
-            await self._ready.wait()
+            await self.wait(None)
 
-    async def wait(self, timeout: float | None) -> bool:
-        """Wait until an item is queued, at most ``timeout`` seconds (None: no limit).
+    async def wait(self, timeout: float | None, quorum: int = 1) -> bool:
+        """Wait until an urgent item or ``quorum`` items are queued, at most ``timeout`` s (None: no limit).
 
         Returns:
-            True if items are queued; False on timeout, or if the inbox is closed and empty.
+            True if that many items (or an urgent one) are queued, or the inbox is closed with items
+            left; False on timeout (fewer items may be queued: ``drain`` them), or if the inbox is closed
+            and empty.
         """
         loop = asyncio.get_running_loop()
         deadline = None if timeout is None else loop.time() + timeout
         while True:
             with self._lock:
-                if self._items:
-                    return True
-                if self._closed:
+                self._bind(loop)
+                self._quorum = max(quorum, 1)
+                if self._satisfied():
+                    return bool(self._items)
+                remaining = None if deadline is None else deadline - loop.time()
+                if remaining is not None and remaining <= 0:
                     return False
-                self._arm()
-            remaining = None if deadline is None else deadline - loop.time()
-            if remaining is not None and remaining <= 0:
-                return False
+                waiter = self._waiter = loop.create_future()
+            expiry = None if remaining is None else loop.call_later(remaining, _settle, waiter)
             try:
-                await asyncio.wait_for(self._ready.wait(), remaining)
-            except asyncio.TimeoutError:
-                return False
+                await waiter
+            finally:
+                if expiry is not None:
+                    expiry.cancel()
+                with self._lock:
+                    if self._waiter is waiter:
+                        self._waiter = None
 
     def on_close(self, callback: Callable[[], None]) -> None:
         """Run ``callback`` (once) when the inbox is closed, e.g. to undeclare its subscription."""
@@ -147,27 +167,36 @@ class Inbox(Generic[T]):
         except InboxClosedError:
             raise StopAsyncIteration from None
 
+    def _satisfied(self) -> bool:
+        """Whether a waiter would have reason to run now (lock held)."""
+        return self._urgent or len(self._items) >= self._quorum or self._closed
+
     def _claim_wake(self) -> asyncio.AbstractEventLoop | None:
-        """The loop to wake, or None if no loop is bound yet or a wake-up is already pending (lock held)."""
-        if self._loop is None or self._wake_pending:
+        """The loop to wake, or None if nobody waits or a wake-up is already pending (lock held)."""
+        if self._loop is None or self._waiter is None or self._wake_pending:
             return None
         self._wake_pending = True
         return self._loop
 
-    def _arm(self) -> None:
-        """Bind to the running loop and prepare to sleep until the next wake-up (lock held)."""
-        loop = asyncio.get_running_loop()
+    def _bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Bind to the running loop on first use (lock held)."""
         if self._loop is None:
             self._loop = loop
         elif self._loop is not loop:
             raise RuntimeError("an Inbox is consumed from one event loop only")
-        self._ready.clear()
 
     def _wake(self) -> None:
         with self._lock:
             self._wake_pending = False
             self.wakeups += 1
-        self._ready.set()
+            waiter = self._waiter
+        _settle(waiter)
+
+
+def _settle(waiter: asyncio.Future | None) -> None:
+    """End a wait (woken or timed out); the waiter re-checks what is queued."""
+    if waiter is not None and not waiter.done():
+        waiter.set_result(None)
 
 
 def _running_loop() -> asyncio.AbstractEventLoop | None:

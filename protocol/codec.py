@@ -82,6 +82,8 @@ class Integer(FieldKind):
         self.minimum = minimum
 
     def coerce(self, name: str, value: Any) -> int:
+        if type(value) is int and self.minimum <= value < _INT_LIMIT:  # the common case, checked first
+            return value
         if not _is_integer(value):
             raise ProtocolError(f"field {name!r}: expected an integer, got {_type_name(value)}")
         if not self.minimum <= int(value) < _INT_LIMIT:
@@ -99,6 +101,8 @@ class Real(FieldKind):
         self.optional = optional
 
     def coerce(self, name: str, value: Any) -> float | None:
+        if type(value) is float and math.isfinite(value):  # the common case, checked first
+            return value
         if value is None and self.optional:
             return None
         if not _is_number(value):
@@ -159,13 +163,16 @@ class Array(FieldKind):
         kind = self.dtype.kind
         self._leaf_ok = {"f": _is_number, "i": _is_integer}.get(kind, _is_flag)
         self._what = {"f": "numbers", "i": "integers"}.get(kind, "booleans")
+        self._leaf_type = {"f": float, "i": int}.get(kind, bool)
+        self._allowed = {"f": "fiu", "i": "iu"}.get(kind, "b")
 
     def coerce(self, name: str, value: Any) -> np.ndarray:
-        array = (
-            self._from_ndarray(name, value)
-            if isinstance(value, np.ndarray)
-            else self._from_lists(name, value)
-        )
+        if type(value) is list and len(self.shape) == 1 and self._plain_leaves(value):
+            array = np.array(value, dtype=self.dtype)  # the common case: a flat list of the right type
+        elif isinstance(value, np.ndarray):
+            array = self._from_ndarray(name, value)
+        else:
+            array = self._from_lists(name, value)
         if self.dtype.kind == "f" and not np.isfinite(array).all():
             raise ProtocolError(f"field {name!r}: contains a non-finite number")
         if self.dtype.kind == "i" and array.size and not 0 <= array.min() <= array.max() < _INT_LIMIT:
@@ -176,9 +183,16 @@ class Array(FieldKind):
     def to_wire(self, value: np.ndarray) -> list:
         return value.tolist()
 
+    def _plain_leaves(self, value: list) -> bool:
+        """Whether a flat list has the declared length (if fixed) and only leaves of the array's own
+        Python type (float, int or bool; no subclass): then nothing needs checking one by one."""
+        leaf = self._leaf_type
+        return (self.shape[0] is None or len(value) == self.shape[0]) and all(
+            type(item) is leaf for item in value
+        )
+
     def _from_ndarray(self, name: str, value: np.ndarray) -> np.ndarray:
-        allowed = {"f": "fiu", "i": "iu"}.get(self.dtype.kind, "b")
-        if value.dtype.kind not in allowed:
+        if value.dtype.kind not in self._allowed:
             raise ProtocolError(f"field {name!r}: expected an array of {self._what}, got dtype {value.dtype}")
         self._check_shape(name, value.shape)
         return np.array(value, dtype=self.dtype)
@@ -207,6 +221,8 @@ class Array(FieldKind):
                 raise ProtocolError(f"field {name!r}: expected {self._what}, got {_type_name(item)}")
 
     def _check_shape(self, name: str, shape: tuple[int, ...]) -> None:
+        if shape == self.shape:
+            return
         fits = len(shape) == len(self.shape) and all(
             want is None or want == got for want, got in zip(self.shape, shape, strict=True)
         )

@@ -197,3 +197,28 @@ class Keys:
                     return int(chunk)
                 raise ValueError(f"key {key!r}: robot id chunk {chunk!r} is not a non-negative integer")
         raise ValueError(f"key {key!r} is not a robot key of run {self.root!r}")
+
+
+class RobotIds:
+    """``Keys.robot_id`` of the keys a process hears, remembered (it hears the same few keys every tick),
+    with -1 for a key that is not a robot key of the run."""
+
+    LIMIT = 4096
+    """Keys remembered at most: a stream of foreign keys must not grow the memory without bound."""
+
+    def __init__(self, keys: Keys) -> None:
+        """Look ids up in ``keys``."""
+        self.keys = keys
+        self._ids: dict[str, int] = {}
+
+    def __call__(self, key: str) -> int:
+        """The robot id in ``key``, or -1."""
+        robot = self._ids.get(key)
+        if robot is None:
+            try:
+                robot = self.keys.robot_id(key)
+            except ValueError:
+                robot = -1
+            if len(self._ids) < self.LIMIT:
+                self._ids[key] = robot
+        return robot

@@ -46,6 +46,7 @@ __all__ = [
     "decode_scenario",
     "encode",
     "encode_scenario",
+    "encode_sensed_states",
 ]
 
 CONTROL_KINDS = ("start", "stop", "pause", "resume")
@@ -88,8 +89,19 @@ class Message:
     TYPE: ClassVar[str]
 
     def __post_init__(self) -> None:
+        self._validate(self.__dict__)
+
+    @classmethod
+    def _from_fields(cls, values: Mapping[str, Any]) -> Message:
+        """The message of ``values`` (a map holding every field), validated as the constructor does,
+        without first storing the raw values as the dataclass constructor would."""
+        msg = object.__new__(cls)
+        msg._validate(values)
+        return msg
+
+    def _validate(self, values: Mapping[str, Any]) -> None:
         for name, kind in _kinds(type(self)):
-            object.__setattr__(self, name, kind.coerce(name, getattr(self, name)))
+            object.__setattr__(self, name, kind.coerce(name, values[name]))
         self._check()
 
     def _check(self) -> None:
@@ -139,10 +151,14 @@ class SensedState(Message):
     def _check(self) -> None:
         if self.robot_id in self.neighbours or (np.diff(self.neighbours) <= 0).any():
             raise ProtocolError("field 'neighbours' must be ascending ids other than the robot's own")
-        if self.obstacles.shape[0] != self.d_o.shape[0]:
+        self._check_sizes(self.obstacles, self.d_o)
+
+    @staticmethod
+    def _check_sizes(obstacles: np.ndarray, d_o: np.ndarray) -> None:
+        if obstacles.shape[0] != d_o.shape[0]:
             raise ProtocolError(
-                f"fields 'obstacles' and 'd_o' disagree: {self.obstacles.shape[0]} obstacles, "
-                f"{self.d_o.shape[0]} safety distances"
+                f"fields 'obstacles' and 'd_o' disagree: {obstacles.shape[0]} obstacles, "
+                f"{d_o.shape[0]} safety distances"
             )
 
 
@@ -265,6 +281,66 @@ def encode(msg: Message) -> bytes:
     return pack(data)
 
 
+def encode_sensed_states(
+    tick: int,
+    t: float,
+    robots: np.ndarray,
+    positions: np.ndarray,
+    obstacles: np.ndarray,
+    d_o: np.ndarray,
+    sensed: np.ndarray,
+    goal: np.ndarray,
+    neighbours: np.ndarray,
+) -> dict[int, bytes]:
+    """The sensed states of one tick for a whole swarm, encoded: for each robot i in ``robots`` the bytes
+    of ``encode(SensedState(tick, t, i, positions[i], obstacles[sensed[i]], d_o[sensed[i]], goal,
+    flatnonzero(neighbours[i])))``, with the checks that constructor makes done once for the swarm
+    rather than once per robot (the world sends N of these every tick).
+
+    Args:
+        tick: tick index k.
+        t: simulated time of tick k, seconds.
+        robots: ids of the robots to build states for.
+        positions: (N, 2) true positions, metres.
+        obstacles: (K, 2) centres of every obstacle, metres.
+        d_o: (K,) their safety distances, metres.
+        sensed: (N, K) bool, obstacle o is within robot i's sensing range.
+        goal: (2,) the goal, metres.
+        neighbours: (N, N) bool, robot j is listed to robot i; the diagonal must be False.
+
+    Raises:
+        ProtocolError: a value ``SensedState`` would refuse.
+    """
+    kinds = dict(_kinds(SensedState))
+    tick, t = kinds["tick"].coerce("tick", tick), kinds["t"].coerce("t", t)
+    goal = kinds["goal"].coerce("goal", goal).tolist()
+    obstacles = kinds["obstacles"].coerce("obstacles", obstacles)
+    d_o = kinds["d_o"].coerce("d_o", d_o)
+    positions = Array((None, 2)).coerce("position", positions)
+    sensed = Array((positions.shape[0], obstacles.shape[0]), np.bool_).coerce("sensed", sensed)
+    neighbours = Array((positions.shape[0],) * 2, np.bool_).coerce("neighbours", neighbours)
+    SensedState._check_sizes(obstacles, d_o)
+    if neighbours.diagonal().any():
+        raise ProtocolError("field 'neighbours' must be ascending ids other than the robot's own")
+    envelope = {"v": PROTOCOL_VERSION, "type": SensedState.TYPE}
+    states = {}
+    for i in np.asarray(robots, dtype=np.int64).tolist():
+        robot_id = kinds["robot_id"].coerce("robot_id", i)
+        seen = sensed[robot_id]
+        values = (
+            tick,
+            t,
+            robot_id,
+            positions[robot_id].tolist(),
+            obstacles[seen].tolist(),
+            d_o[seen].tolist(),
+            goal,
+            np.flatnonzero(neighbours[robot_id]).tolist(),
+        )
+        states[robot_id] = pack({**envelope, **dict(zip(kinds, values, strict=True))})
+    return states
+
+
 def decode(
     payload: bytes | bytearray | memoryview,
     expected: type[Message] | tuple[type[Message], ...] | None = None,
@@ -291,7 +367,7 @@ def decode(
     cls = _message_class(data, expected)
     names = [name for name, _ in _kinds(cls)]
     _check_field_names(cls.TYPE, data, names)
-    msg = cls(**{name: data[name] for name in names})
+    msg = cls._from_fields(data)
     if n_robots is not None:
         _check_robots(msg, n_robots)
     if robot_id is not None and getattr(msg, "robot_id", robot_id) != robot_id:

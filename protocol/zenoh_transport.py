@@ -86,7 +86,7 @@ class ZenohTransport(Transport):
             if sample.kind == zenoh.SampleKind.PUT:
                 callback(Sample(str(sample.key_expr), sample.payload.to_bytes()))
 
-        subscriber = self._session.declare_subscriber(validate_keyexpr(keyexpr), on_sample)
+        subscriber = self._session.declare_subscriber(validate_keyexpr(keyexpr), _direct(on_sample))
         return self._own(Handle(subscriber.undeclare))
 
     def liveliness_callback(self, keyexpr: str, callback: Callable[[LivelinessEvent], None]) -> Handle:
@@ -165,6 +165,13 @@ class ZenohTransport(Transport):
             except zenoh.ZError:
                 _LOG.warning("failed to undeclare a publisher during close", exc_info=True)
         self._session.close()
+
+
+def _direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """``callback`` run on the Zenoh thread that received the sample, not handed to a Python thread of its
+    own first (Zenoh's default): one thread wake-up less per sample. For callbacks that only convert the
+    sample and queue it, never block and never call back into Zenoh."""
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 async def _collect(

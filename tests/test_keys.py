@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from nsb_swarm.protocol.keys import (
     Keys,
+    RobotIds,
     concrete_key,
     intersects,
     selector_key,
@@ -171,3 +172,13 @@ def test_intersects_agrees_with_zenoh(a, b):
 def test_validation_refuses_what_is_outside_the_subset(outside):
     with pytest.raises(ValueError):
         validate_keyexpr(outside)
+
+
+def test_robot_ids_remember_keys_and_give_minus_one_for_foreign_ones():
+    keys = Keys("run1")
+    ids = RobotIds(keys)
+    assert ids(keys.pose(7)) == 7 and ids(keys.pose(7)) == 7 and ids(keys.alive(3)) == 3
+    assert ids("nsb/run1/robot/07/pose") == -1 and ids("nsb/run2/robot/3/pose") == -1
+    for j in range(RobotIds.LIMIT + 10):  # a flood of distinct keys: answered, not all remembered
+        assert ids(f"nsb/other/{j}") == -1
+    assert len(ids._ids) == RobotIds.LIMIT

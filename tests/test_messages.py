@@ -29,6 +29,7 @@ from nsb_swarm.protocol.messages import (
     decode_scenario,
     encode,
     encode_scenario,
+    encode_sensed_states,
 )
 from nsb_swarm.protocol.stats import StreamStats
 
@@ -432,3 +433,62 @@ def test_stats_count_received_and_invalid_and_rate_limit_warnings(caplog):
         "pose: dropped invalid message: field 't': expected a number, got NoneType "
         "(3 more invalid since the last warning)",
     ]
+
+
+@st.composite
+def swarm_ticks(draw):
+    n, k = draw(st.integers(1, 8)), draw(st.integers(0, 5))
+    positions = np.array(draw(st.lists(vec2, min_size=n, max_size=n)))
+    obstacles = np.array(draw(st.lists(vec2, min_size=k, max_size=k))).reshape(k, 2)
+    d_o = np.array(draw(st.lists(finite, min_size=k, max_size=k)))
+    sensed = np.array(draw(st.lists(st.booleans(), min_size=n * k, max_size=n * k)), bool).reshape(n, k)
+    neighbours = np.array(draw(st.lists(st.booleans(), min_size=n * n, max_size=n * n))).reshape(n, n)
+    np.fill_diagonal(neighbours, False)
+    robots = np.array(sorted(draw(st.sets(st.integers(0, n - 1)))), dtype=np.int64)
+    goal = np.array(draw(vec2))
+    return draw(index), draw(finite), robots, positions, obstacles, d_o, sensed, goal, neighbours
+
+
+@given(swarm_ticks())
+def test_a_swarm_of_states_encodes_to_the_bytes_of_each_state_alone(tick_inputs):
+    tick, t, robots, positions, obstacles, d_o, sensed, goal, neighbours = tick_inputs
+    states = encode_sensed_states(*tick_inputs)
+    assert list(states) == robots.tolist()
+    for i in robots.tolist():
+        alone = SensedState(
+            tick,
+            t,
+            i,
+            positions[i],
+            obstacles[sensed[i]],
+            d_o[sensed[i]],
+            goal,
+            np.flatnonzero(neighbours[i]),
+        )
+        assert states[i] == encode(alone)
+
+
+def test_a_swarm_of_states_is_refused_where_one_state_would_be():
+    n = 3
+    good = dict(
+        tick=1,
+        t=0.1,
+        robots=np.arange(n),
+        positions=np.zeros((n, 2)),
+        obstacles=np.ones((1, 2)),
+        d_o=np.ones(1),
+        sensed=np.ones((n, 1), bool),
+        goal=np.zeros(2),
+        neighbours=~np.eye(n, dtype=bool),
+    )
+    encode_sensed_states(**good)
+    bad = {
+        "positions": np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0]]),
+        "d_o": np.ones(2),
+        "neighbours": np.ones((n, n), bool),
+        "tick": -1,
+        "goal": np.array([0.0, np.inf]),
+    }
+    for name, value in bad.items():
+        with pytest.raises(ProtocolError):
+            encode_sensed_states(**{**good, name: value})

@@ -218,16 +218,48 @@ async def test_a_wrapper_sees_every_message_in_and_out(bus):
 
 async def test_inbox_wakes_the_loop_once_per_burst():
     inbox: Inbox[int] = Inbox()
+    waiter = asyncio.create_task(inbox.wait(5.0))
+    await asyncio.sleep(0)  # the waiter is armed
     pusher = threading.Thread(target=lambda: [inbox.push(i) for i in range(1000)])
     pusher.start()
     pusher.join()  # the loop is blocked meanwhile: every push lands in one burst
-    assert [await inbox.get() for _ in range(1000)] == list(range(1000))
-    await asyncio.sleep(0)  # let the one scheduled wake-up run
+    assert await waiter is True
+    assert inbox.drain() == list(range(1000))
     assert inbox.wakeups == 1
-    inbox.push(1000)
+    inbox.push(1000)  # nobody waits: nothing to wake
     await asyncio.sleep(0)
-    assert inbox.drain() == [1000]
-    assert inbox.wakeups == 2
+    assert inbox.wakeups == 1
+    assert [await inbox.get()] == [1000]
+
+
+async def test_inbox_wakes_for_a_quorum_of_batched_items_or_one_urgent_item():
+    inbox: Inbox[int] = Inbox()
+    waiter = asyncio.create_task(inbox.wait(5.0, quorum=3))
+    await asyncio.sleep(0)
+    for i in range(2):
+        threading.Thread(target=inbox.push_batched, args=(i,)).start()
+    await asyncio.sleep(0.05)
+    assert not waiter.done() and inbox.wakeups == 0  # two of three: still asleep
+    threading.Thread(target=inbox.push_batched, args=(2,)).start()
+    assert await asyncio.wait_for(waiter, 5.0) is True
+    assert inbox.drain() == [0, 1, 2] and inbox.wakeups == 1
+
+    waiter = asyncio.create_task(inbox.wait(5.0, quorum=10))
+    await asyncio.sleep(0)
+    threading.Thread(target=inbox.push, args=(3,)).start()  # urgent
+    assert await asyncio.wait_for(waiter, 5.0) is True
+    assert inbox.drain() == [3] and inbox.wakeups == 2
+
+
+async def test_inbox_wait_for_a_quorum_times_out_with_fewer_items_queued():
+    inbox: Inbox[int] = Inbox()
+    inbox.push_batched(1)
+    assert await inbox.wait(0.02, quorum=2) is False
+    assert inbox.drain() == [1]
+    inbox.push_batched(2)
+    inbox.push_batched(3)
+    assert await inbox.wait(0.02, quorum=2) is True  # already there: no sleep
+    assert inbox.wakeups == 0
 
 
 async def test_inbox_wait_times_out_and_returns_true_when_items_arrive():

@@ -295,15 +295,17 @@ async def test_inbox_wakes_the_loop_once_per_burst_of_network_samples(swarm):
     a, b = swarm.listener(), swarm.connector()
     inbox = a.subscribe(swarm.keys.tick)
     await until_heard(b, swarm.keys.tick, "tick", inbox)
-    await asyncio.sleep(0)
+    inbox.drain()
+    waiter = asyncio.create_task(inbox.wait(30.0))
+    await asyncio.sleep(0)  # armed
     before = inbox.wakeups
     for i in range(2000):
         b.put(swarm.keys.tick, struct.pack("<I", i), "tick")
     deadline = time.monotonic() + 10
     while len(inbox) < 2000 and time.monotonic() < deadline:
         time.sleep(0.001)  # blocks the loop on purpose: the whole burst arrives meanwhile
+    assert await asyncio.wait_for(waiter, 5.0) is True
     received = inbox.drain()
-    await asyncio.sleep(0)
     assert [struct.unpack("<I", s.payload)[0] for s in received] == list(range(2000))
     assert inbox.wakeups - before == 1
 

@@ -40,15 +40,15 @@ import numpy as np
 from nsb_swarm.protocol.bridge import Inbox
 from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultyTransport, ScheduledFault, ScheduledFaults, first_tick
-from nsb_swarm.protocol.keys import Keys
+from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
     Command,
     Control,
-    SensedState,
     Telemetry,
     Tick,
     encode,
     encode_scenario,
+    encode_sensed_states,
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
@@ -218,6 +218,7 @@ class WorldNode:
             raise TypeError("message faults need the world's transport to be a FaultyTransport")
         self.transport = transport
         self.keys = keys
+        self.robot_of = RobotIds(keys)
         self.scenario = scenario
         self.options = options
         self.sinks = tuple(sinks)
@@ -281,7 +282,8 @@ class WorldNode:
         """Serve the scenario, wait for the swarm, play every tick, stop the swarm; return the run."""
         payload = encode_scenario(self.scenario.to_dict())
         self.transport.serve(self.keys.scenario, lambda: payload)
-        self.transport.subscribe_callback(self.keys.commands, self.events.push)
+        # Commands are batched: the loop wakes once the tick's commands are in, not once per command.
+        self.transport.subscribe_callback(self.keys.commands, self.events.push_batched)
         self.transport.subscribe_callback(self.keys.telemetry_all, self.events.push)
         self.transport.liveliness_callback(self.keys.robots_alive, self.events.push)
         self.transport.declare_token(self.keys.world_alive)
@@ -330,14 +332,14 @@ class WorldNode:
         command = self.stats["command"].decode_or_count(item.payload, Command, self.n, key=item.key)
         if command is None:
             return
-        if command.robot_id != _robot_of(self.keys, item.key) or not self._fresh(command):
+        if command.robot_id != self.robot_of(item.key) or not self._fresh(command):
             self.stats["command"].dropped += 1
             return
         self.commands[command.robot_id] = command
 
     def _telemetry(self, item: Sample) -> None:
         telemetry = self.stats["telemetry"].decode_or_count(item.payload, Telemetry, self.n, key=item.key)
-        if telemetry is not None and telemetry.robot_id == _robot_of(self.keys, item.key):
+        if telemetry is not None and telemetry.robot_id == self.robot_of(item.key):
             self.robot_counters[telemetry.robot_id] = dict(telemetry.fields)
 
     def _fresh(self, command: Command) -> bool:
@@ -346,7 +348,7 @@ class WorldNode:
         return command.tick <= self.tick and (held is None or command.tick > held.tick)
 
     def _membership(self, event: LivelinessEvent) -> None:
-        robot = _robot_of(self.keys, event.key)
+        robot = self.robot_of(event.key)
         if not 0 <= robot < self.n:
             return
         change = self.members.apply(robot, event.alive, self.tick)
@@ -357,10 +359,12 @@ class WorldNode:
             self.commands.pop(robot, None)
         self._log(json.dumps(change), name=MEMBERSHIP_LOG)
 
-    async def _pump(self, timeout: float) -> None:
-        if await self.events.wait(max(timeout, 0.0)):
-            for item in self.events.drain():
-                self._handle(item)
+    async def _pump(self, timeout: float, commands: int = 1) -> None:
+        """Wait (at most ``timeout`` s) for an event other than a command, or for ``commands`` commands,
+        and fold in everything queued."""
+        await self.events.wait(max(timeout, 0.0), commands)
+        for item in self.events.drain():
+            self._handle(item)
 
     async def _join(self) -> None:
         """Wait for the expected robots' tokens: every robot at the start (a robot missing at the join
@@ -441,39 +445,31 @@ class WorldNode:
         centres, d_o, radii = self._obstacles()
         sensed = sensed_obstacles(positions, centres, radii, self.scenario.sensing_range)
         neighbours = interaction_neighbours(positions, live, self.reach)
-        self.states = {}
-        for i in np.flatnonzero(live):
-            state = SensedState(
-                tick=self.tick,
-                t=t,
-                robot_id=int(i),
-                position=positions[i],
-                obstacles=centres[sensed[i]],
-                d_o=d_o[sensed[i]],
-                goal=self.scenario.goal,
-                neighbours=np.flatnonzero(neighbours[i]),
-            )
-            self.states[int(i)] = self._put(self.keys.state(int(i)), state, "state")
+        goal, robots = self.scenario.goal, np.flatnonzero(live)
+        self.states = encode_sensed_states(
+            self.tick, t, robots, positions, centres, d_o, sensed, goal, neighbours
+        )
+        for i, payload in self.states.items():
+            self._send(self.keys.state(i), payload, "state")
 
     def _resend_states(self, robots: np.ndarray) -> None:
         """The tick's state again to the robots of the mask ``robots``: the state or the command may have
         been lost."""
         for i in np.flatnonzero(robots).tolist():
-            self.transport.put(self.keys.state(i), self.states[i], "state")
-            self.stats["state"].sent += 1
-            self._record_protocol(self.keys.state(i), self.states[i])
+            self._send(self.keys.state(i), self.states[i], "state")
             self.states_resent += 1
 
     def _tell_listeners(self) -> None:
         for listener in self.tick_listeners:
             listener(self.tick, self.tick * self.scenario.dt)
 
-    def _put(self, key: str, message, stream: str) -> bytes:
-        payload = encode(message)
+    def _put(self, key: str, message, stream: str) -> None:
+        self._send(key, encode(message), stream)
+
+    def _send(self, key: str, payload: bytes, stream: str) -> None:
         self.transport.put(key, payload, stream)
         self.stats[stream].sent += 1
         self._record_protocol(key, payload)
-        return payload
 
     def _record_protocol(self, key: str, payload: bytes) -> None:
         for sink in self.protocol_sinks:
@@ -557,7 +553,7 @@ class WorldNode:
                     self._tell_listeners()
                     retries += 1  # back off: a slow tick must not turn into a storm of re-sends
                     retry = loop.time() + retry_delay(self.options.retransmit_s, self.tick_time, retries)
-                await self._pump(min(deadline, retry) - loop.time())
+                await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
             self._integrate(zero_order_hold=False)
             self._progress()
             if not retries:  # the usual tick, so that re-sends start when a tick is late, not merely slow
@@ -572,7 +568,8 @@ class WorldNode:
             self._announce()
             next_tick += period
             while loop.time() < next_tick:
-                await self._pump(next_tick - loop.time())
+                # commands wait in the inbox until the tick is due: the latest of each robot applies
+                await self._pump(next_tick - loop.time(), commands=sys.maxsize)
             self._integrate(zero_order_hold=True)
             self._progress()
 
@@ -627,10 +624,3 @@ def interaction_neighbours(positions: np.ndarray, live: np.ndarray, reach: float
         return pair
     gaps = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
     return pair & (gaps < reach)
-
-
-def _robot_of(keys: Keys, key: str) -> int:
-    try:
-        return keys.robot_id(key)
-    except ValueError:
-        return -1
