@@ -168,17 +168,31 @@ class Array(FieldKind):
 
     def coerce(self, name: str, value: Any) -> np.ndarray:
         if type(value) is list and len(self.shape) == 1 and self._plain_leaves(value):
-            array = np.array(value, dtype=self.dtype)  # the common case: a flat list of the right type
-        elif isinstance(value, np.ndarray):
-            array = self._from_ndarray(name, value)
+            # The common case, a flat list of the right Python type: its values are checked in Python,
+            # cheaper than numpy for the few numbers of a pose or a command.
+            self._check_leaf_values(name, value)
+            array = np.array(value, dtype=self.dtype)
         else:
-            array = self._from_lists(name, value)
+            array = (
+                self._from_ndarray(name, value)
+                if isinstance(value, np.ndarray)
+                else self._from_lists(name, value)
+            )
+            self._check_values(name, array)
+        array.setflags(write=False)
+        return array
+
+    def _check_leaf_values(self, name: str, value: list) -> None:
+        if self.dtype.kind == "f" and not all(map(math.isfinite, value)):
+            raise ProtocolError(f"field {name!r}: contains a non-finite number")
+        if self.dtype.kind == "i" and not all(0 <= item < _INT_LIMIT for item in value):
+            raise ProtocolError(f"field {name!r}: integers must be in [0, 2**63)")
+
+    def _check_values(self, name: str, array: np.ndarray) -> None:
         if self.dtype.kind == "f" and not np.isfinite(array).all():
             raise ProtocolError(f"field {name!r}: contains a non-finite number")
         if self.dtype.kind == "i" and array.size and not 0 <= array.min() <= array.max() < _INT_LIMIT:
             raise ProtocolError(f"field {name!r}: integers must be in [0, 2**63)")
-        array.setflags(write=False)
-        return array
 
     def to_wire(self, value: np.ndarray) -> list:
         return value.tolist()
@@ -199,8 +213,13 @@ class Array(FieldKind):
 
     def _from_lists(self, name: str, value: Any) -> np.ndarray:
         self._check_nested(name, value, self.shape)
+        try:
+            array = np.array(value, dtype=self.dtype)
+        except OverflowError:  # an integer too large for int64 or float64 (msgpack carries up to 2**64)
+            wanted = "integers in [0, 2**63)" if self.dtype.kind == "i" else "finite numbers"
+            raise ProtocolError(f"field {name!r}: expected {wanted}, got an integer out of range") from None
         # reshape gives an empty (0, 2) array its declared rank, which np.array([]) alone loses.
-        return np.array(value, dtype=self.dtype).reshape((-1, *self.shape[1:]))
+        return array.reshape((-1, *self.shape[1:]))
 
     def _check_nested(self, name: str, value: Any, shape: Shape) -> None:
         if not isinstance(value, (list, tuple)):

@@ -255,6 +255,16 @@ _GOOD_POSE = msgpack.packb(_pose_map())
             "value",
             "'obstacles' and 'd_o' disagree: 1 obstacles, 2",
         ),
+        (
+            msgpack.packb(_state_map(neighbours=[2**64 - 1])),  # msgpack's largest integer
+            "value",
+            "'neighbours': integers must be in [0, 2**63)",
+        ),
+        (
+            msgpack.packb(_state_map(obstacles=[[1.0, float("nan")]])),
+            "value",
+            "'obstacles': contains a non-finite",
+        ),
         (msgpack.packb({**_GOOD_COMMAND, "active": [1, 0]}), "value", "'active': expected booleans, got int"),
         (msgpack.packb({**_GOOD_COMMAND, "singular": 0}), "value", "'singular': expected a boolean, got int"),
         (
