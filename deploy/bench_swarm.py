@@ -69,7 +69,8 @@ def _block_publisher(session, key: str):
 
 
 def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results) -> None:
-    """The baseline's world: tick + N states out, N commands in, per tick."""
+    """The baseline's world: tick + N states out, N commands in, per tick; puts its result (or the
+    reason it has none) on ``results``."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     try:
         with _raw_session(True, endpoint) as session:
@@ -78,31 +79,50 @@ def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results
             )
             joined: set[str] = set()
             session.liveliness().declare_subscriber(f"raw/{run}/ready/*", _membership(joined), history=True)
-            tick_pub = _block_publisher(session, f"raw/{run}/tick")
-            states = [_block_publisher(session, f"raw/{run}/robot/{i}/state") for i in range(n)]
-            start = time.monotonic()
-            while len(joined) < n:
-                time.sleep(0.01)
-            join_s = time.monotonic() - start
-            padding = {name: b"\0" * max(size - _TICK.size, 0) for name, size in sizes.items()}
-            stamps = []
-            for k in range(ticks):
-                stamps.append(time.monotonic())
-                head = _TICK.pack(k)
-                tick_pub.put(head + padding["tick"])
-                for pub in states:
-                    pub.put(head + padding["state"])
-                got = 0
-                while got < n:
-                    if _TICK.unpack_from(inbox.get(timeout=30.0))[0] == k:
-                        got += 1
-            stamps.append(time.monotonic())
-            _stop_all(session, f"raw/{run}/stop", joined)
-            results.put({"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps]})
-            results.close()
-            results.join_thread()  # the queue's feeder thread must flush before os._exit
+            try:
+                results.put(_raw_ticks(session, run, n, ticks, sizes, inbox, joined))
+            finally:
+                _stop_all(session, f"raw/{run}/stop", joined)
+        results.close()
+        results.join_thread()  # the queue's feeder thread must flush before os._exit
     finally:
         os._exit(0)
+
+
+def _raw_ticks(session, run: str, n: int, ticks: int, sizes: dict, inbox, joined: set[str]) -> dict:
+    tick_pub = _block_publisher(session, f"raw/{run}/tick")
+    states = [_block_publisher(session, f"raw/{run}/robot/{i}/state") for i in range(n)]
+    start = time.monotonic()
+    while len(joined) < n:
+        if time.monotonic() - start > mesh_timeout_s(n):
+            return {
+                "error": f"{len(joined)} of {n} robots had heard every other robot within "
+                f"{mesh_timeout_s(n):.0f} s (the peer mesh did not form)"
+            }
+        time.sleep(0.01)
+    join_s = time.monotonic() - start
+    padding = {name: b"\0" * max(size - _TICK.size, 0) for name, size in sizes.items()}
+    stamps = []
+    for k in range(ticks):
+        stamps.append(time.monotonic())
+        head = _TICK.pack(k)
+        tick_pub.put(head + padding["tick"])
+        for pub in states:
+            pub.put(head + padding["state"])
+        got = 0
+        while got < n:
+            try:
+                got += _TICK.unpack_from(inbox.get(timeout=30.0))[0] == k
+            except queue.Empty:
+                return {"error": f"{n - got} commands of tick {k} did not come within 30 s"}
+    stamps.append(time.monotonic())
+    return {"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps]}
+
+
+def mesh_timeout_s(n: int) -> float:
+    """How long the baseline waits for its N peers to have met one another, seconds: each of the
+    N (N - 1) / 2 sessions is opened by a handshake, which 2 cores on N processes take a while to do."""
+    return 60.0 + 1.5 * n
 
 
 def _membership(members: set[str]):
@@ -148,7 +168,7 @@ def _raw_agent(endpoint: str, run: str, i: int, n: int, sizes: dict) -> None:
                 f"raw/{run}/alive/*", lambda s: seen.add(str(s.key_expr)), history=True
             )
             tokens = [session.liveliness().declare_token(f"raw/{run}/alive/{i}")]  # held until exit
-            deadline = time.monotonic() + 60.0
+            deadline = time.monotonic() + mesh_timeout_s(n)
             while len(seen) < n and time.monotonic() < deadline:
                 time.sleep(0.01)
             tokens.append(session.liveliness().declare_token(f"raw/{run}/ready/{i}"))
@@ -296,8 +316,10 @@ def bench_raw(n: int, ticks: int, warmup: int) -> dict[str, Any]:
         for i in range(n):
             swarm.start_target(f"robot {i}", _raw_agent, (endpoint, run, i, n, sizes))
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
-        _watch(swarm, world, sampler, timeout_s=600)
+        _watch(swarm, world, sampler, timeout_s=600 + mesh_timeout_s(n))
         out = results.get(timeout=10)
+    if "error" in out:
+        raise RuntimeError(f"raw baseline: {out['error']}")
     return {
         "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
         "join_s": out["join_s"],
@@ -347,12 +369,7 @@ def run(args) -> int:
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     for n in args.robots:
         ticks = args.ticks or max(60, int(6000 / n))
-        try:
-            results["sizes"][str(n)] = _measure_size(n, ticks, args)
-        except (TimeoutError, RuntimeError, OSError, queue.Empty) as error:
-            # a size that cannot be measured here is reported as such, and the others still are
-            results["sizes"][str(n)] = {"ticks": ticks, "error": f"{type(error).__name__}: {error}"}
-            print(f"N={n:4d}  not measured: {type(error).__name__}: {error}", flush=True)
+        results["sizes"][str(n)] = _measure_size(n, ticks, args)
         Path(args.out).write_text(json.dumps(results, indent=2))  # after every size: nothing is lost
     print(f"wrote {args.out}")
     return 0
@@ -361,22 +378,46 @@ def run(args) -> int:
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
     row: dict[str, Any] = {"ticks": ticks}
-    row["raw"] = bench_raw(n, ticks, args.warmup)
-    row["swarm"] = bench_lockstep(n, ticks, args.warmup, args.topology)
-    row["ratio"] = row["swarm"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
-    print(_row(n, row), flush=True)
+    runs = {
+        "raw": lambda: bench_raw(n, ticks, args.warmup),
+        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, args.topology),
+    }
     if args.compact:
-        row["compact"] = bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
-        row["compact_ratio"] = row["compact"]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
+    for name, measure in runs.items():
+        try:
+            row[name] = measure()
+        except MEASUREMENT_ERRORS as error:
+            # a run that cannot be measured here is reported as such, and the others still are
+            row[name] = {"error": f"{type(error).__name__}: {error}"}
+            print(f"N={n:4d}  {name} not measured: {row[name]['error']}", flush=True)
+    for name in ("swarm", "compact"):
+        if "ticks_per_s" in row.get(name, {}) and "ticks_per_s" in row["raw"]:
+            row[RATIO_KEYS[name]] = row[name]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+    print(_row(n, row), flush=True)
+    if "compact_ratio" in row:
         print(_compact_row(n, row), flush=True)
     return row
 
 
+RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}
+"""Where a row keeps each swarm's rate over the baseline's."""
+
+MEASUREMENT_ERRORS = (TimeoutError, RuntimeError, OSError, queue.Empty)
+"""What a run that could not be measured raises (a mesh that did not form, a run past its time)."""
+
+
 def _row(n: int, row: dict) -> str:
     s, r = row["swarm"], row["raw"]
+    if "error" in s:
+        return f"N={n:4d}  swarm not measured" + (
+            f"  raw {r['ticks_per_s']:7.1f} ticks/s" if "error" not in r else ""
+        )
+    raw = "raw not measured" if "error" in r else f"raw {r['ticks_per_s']:7.1f} ticks/s"
+    ratio = f"ratio {row['ratio']:.2f}" if "ratio" in row else "ratio n/a"
     return (
-        f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  raw {r['ticks_per_s']:7.1f} ticks/s  "
-        f"ratio {row['ratio']:.2f}  join {s['join_s']:.2f} s  "
+        f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  {raw}  "
+        f"{ratio}  join {s['join_s']:.2f} s  "
         f"agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} ms/tick  "
         f"RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
         f"deliveries/tick {s['messages_per_tick']['delivered']}"

@@ -46,3 +46,26 @@ def test_bench_swarm_writes_its_figures(tmp_path):
     assert row["swarm"]["deadline_misses"] == 0
     assert row["swarm"]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
     assert row["ratio"] > 0
+
+
+@pytest.mark.network
+@pytest.mark.timeout(180)
+def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_path, monkeypatch):
+    import argparse
+
+    from nsb_swarm.deploy import bench_swarm
+
+    def no_mesh(n, ticks, warmup):
+        raise RuntimeError("raw baseline: 1 of 3 robots had heard every other robot within 60 s")
+
+    monkeypatch.setattr(bench_swarm, "bench_raw", no_mesh)
+    parser = argparse.ArgumentParser()
+    bench_swarm.add_arguments(parser)
+    out = tmp_path / "swarm.json"
+    args = parser.parse_args(
+        ["--robots", "3", "--ticks", "20", "--warmup", "5", "--no-compact", "--out", str(out)]
+    )
+    assert bench_swarm.run(args) == 0
+    row = json.loads(out.read_text())["sizes"]["3"]
+    assert row["raw"]["error"].startswith("RuntimeError: raw baseline: 1 of 3 robots")
+    assert row["swarm"]["ticks_per_s"] > 0 and "ratio" not in row
