@@ -12,6 +12,7 @@ agree bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -144,7 +145,12 @@ def robot_velocity(
     heard[i] = False
     # Unknown rows are never heard; finite stand-ins keep nan out of the arithmetic.
     others = np.where(known[:, None], positions, 0.0)
-    return _control(_scene(positions[i : i + 1], others, heard[None, :], obstacles, d_o, goal), params)
+    # Without a robot axis (see Scene): the same operations on scalars instead of arrays of one.
+    out = _control(_scene(positions[i], others, heard, obstacles, d_o, goal), params)
+    return ControlOutput(*(np.asarray(getattr(out, name))[None] for name in _OUTPUT_FIELDS))
+
+
+_OUTPUT_FIELDS = tuple(field.name for field in dataclasses.fields(ControlOutput))
 
 
 def saturate(terms: np.ndarray, v_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -156,13 +162,15 @@ def saturate(terms: np.ndarray, v_max: float) -> tuple[np.ndarray, np.ndarray]:
     Hence the scaled term is the lowest one whose higher terms sum to at most v_max.
 
     Args:
-        terms: (R, T, 2) projected task contributions, highest priority first, m/s.
+        terms: (R, T, 2) projected task contributions, highest priority first, m/s (or (T, 2)).
         v_max: the speed limit, m/s, positive.
 
     Returns:
         The scaled terms (R, T, 2), whose sum in stack order has norm v_max up to rounding where it was
         above, and (R,) bool: which robots were scaled.
     """
+    shape = terms.shape
+    terms = terms.reshape(-1, *shape[-2:])  # one robot axis, whether there was one or not
     robots, count, _ = terms.shape
     partial = np.concatenate([np.zeros((robots, 1, 2)), np.cumsum(terms, axis=1)], axis=1)
     speed_sq = partial[..., 0] * partial[..., 0] + partial[..., 1] * partial[..., 1]
@@ -175,7 +183,7 @@ def saturate(terms: np.ndarray, v_max: float) -> tuple[np.ndarray, np.ndarray]:
     level = np.arange(count)
     scale = np.where(level < scaled[:, None], 1.0, np.where(level == scaled[:, None], s[:, None], 0.0))
     scale = np.where(saturated[:, None], scale, 1.0)
-    return terms * scale[..., None], saturated
+    return (terms * scale[..., None]).reshape(shape), saturated.reshape(shape[:-2])
 
 
 def _fit_scale(a: np.ndarray, b: np.ndarray, v_max: float) -> np.ndarray:
@@ -221,8 +229,8 @@ def _control(scene: Scene, params: ControllerParams) -> ControlOutput:
     saturated = np.zeros(scene.robots, dtype=bool)
     if params.v_max is not None:
         terms, saturated = saturate(terms, params.v_max)
-    u = linalg.ordered_sum(terms, axis=1)
-    readings = monitor.read(scene, params, results, Vec2(u[:, 0], u[:, 1]))
+    u = linalg.ordered_sum(terms, axis=-2)
+    readings = monitor.read(scene, params, results, Vec2(u[..., 0], u[..., 1]))
     return ControlOutput(u, terms, active, *readings, saturated)
 
 
@@ -233,8 +241,8 @@ def _compose(scene: Scene, params: ControllerParams) -> tuple[dict[str, TaskResu
         The tasks by name, the terms N_{<k} u_k (R, T, 2) and the activity (R, T).
     """
     count = len(params.stack)
-    terms = np.empty((scene.robots, count, 2))
-    active = np.empty((scene.robots, count), dtype=bool)
+    terms = np.empty((*scene.robots, count, 2))
+    active = np.empty((*scene.robots, count), dtype=bool)
     higher: linalg.Sym2 | None = None  # G_{<k}; None above the first task, where N_{<1} = I
     results: dict[str, TaskResult] = {}
     for k, name in enumerate(params.stack):
@@ -243,8 +251,8 @@ def _compose(scene: Scene, params: ControllerParams) -> tuple[dict[str, TaskResu
         term = result.velocity
         if higher is not None:
             term = linalg.null_apply(projector(params, higher), term)
-        terms[:, k, 0], terms[:, k, 1] = term
-        active[:, k] = result.active
+        terms[..., k, 0], terms[..., k, 1] = term
+        active[..., k] = result.active
         if has_lower:
             # G_{<k+1} = G_{<k} + J_k^T J_k: the Gram matrix of the augmented (stacked) Jacobian.
             higher = result.gram if higher is None else linalg.add(higher, result.gram)

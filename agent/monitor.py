@@ -57,14 +57,14 @@ def read(scene: Scene, params: ControllerParams, results: dict[str, TaskResult],
 def _nearest_error(scene: Scene) -> np.ndarray:
     """sigma_o - d_o of the obstacle with the smallest such error, nan without obstacles."""
     error = scene.targets.error
-    if error.shape[1] == 0:
+    if error.shape[-1] == 0:
         return np.full(scene.robots, np.nan)
-    return error.min(axis=1)
+    return error.min(axis=-1)
 
 
 def _obstacle_error_sq(scene: Scene, params: ControllerParams, active: np.ndarray) -> np.ndarray:
     """sigma~_o^2 summed over the obstacle task's rows, 0 where the task is inactive or absent."""
-    rows = obstacle_rows(scene, params.obstacle_mode) & active[:, None]
+    rows = obstacle_rows(scene, params.obstacle_mode) & active[..., None]
     error = scene.targets.error
     return linalg.ordered_sum(np.where(rows, error * error, 0.0))
 

@@ -72,11 +72,15 @@ class Targets(NamedTuple):
 class Scene:
     """What R robots perceive, the common input of every task.
 
+    The robot axis may also be absent (p of shape (2,), heard of shape (M,)): one robot's own view,
+    which the robot process evaluates. Every per-robot quantity then has shape () instead of (R,), and
+    numpy works on scalars, several times cheaper than on arrays of one element, with the same bits.
+
     Attributes:
-        p: (R, 2) own positions, metres.
+        p: (R, 2) own positions, metres (or (2,)).
         others: (M, 2) the swarm's positions as known, metres; finite everywhere (rows that are not
             heard may hold any finite value).
-        heard: (R, M) bool, robot r hears robot j; False on the robot itself.
+        heard: (R, M) bool, robot r hears robot j; False on the robot itself (or (M,)).
         obstacles: (K, 2) obstacle centres, metres (K may be 0).
         d_o: (K,) safety distances from the centres, metres.
         goal: (2,) goal position, metres.
@@ -90,15 +94,15 @@ class Scene:
     goal: np.ndarray
 
     @property
-    def robots(self) -> int:
-        """R, the number of robots evaluated at once."""
-        return self.p.shape[0]
+    def robots(self) -> tuple[int, ...]:
+        """The shape of a per-robot quantity: (R,), or () without a robot axis."""
+        return self.p.shape[:-1]
 
     @cached_property
     def pairs(self) -> Pairs:
         """Robot-to-neighbour geometry, computed once for the swarm and collision tasks."""
-        dx = self.others[:, 0] - self.p[:, 0, None]
-        dy = self.others[:, 1] - self.p[:, 1, None]
+        dx = self.others[:, 0] - self.p[..., 0, None]
+        dy = self.others[:, 1] - self.p[..., 1, None]
         # In place, to spare the swarm-sized temporaries; the same operations as sqrt(dx*dx + dy*dy).
         distance = np.multiply(dx, dx)
         distance += np.multiply(dy, dy)
@@ -110,15 +114,15 @@ class Scene:
     @cached_property
     def targets(self) -> Targets:
         """Robot-to-obstacle geometry."""
-        dx = self.obstacles[:, 0] - self.p[:, 0, None]
-        dy = self.obstacles[:, 1] - self.p[:, 1, None]
+        dx = self.obstacles[:, 0] - self.p[..., 0, None]
+        dy = self.obstacles[:, 1] - self.p[..., 1, None]
         distance = np.sqrt(dx * dx + dy * dy)
         return Targets(dx, dy, distance, distance - self.d_o)
 
     @cached_property
     def to_goal(self) -> Vec2:
         """p_g - p_i, metres."""
-        return Vec2(self.goal[0] - self.p[:, 0], self.goal[1] - self.p[:, 1])
+        return Vec2(self.goal[0] - self.p[..., 0], self.goal[1] - self.p[..., 1])
 
     @cached_property
     def sigma_g(self) -> np.ndarray:
@@ -181,10 +185,10 @@ def obstacle_rows(scene: Scene, mode: str) -> np.ndarray:
     """
     t = scene.targets
     inside = (t.error < 0.0) & (t.distance > 0.0)
-    if mode == "all" or inside.shape[1] == 0:
+    if mode == "all" or inside.shape[-1] == 0:
         return inside
-    nearest = np.argmin(np.where(inside, t.error, np.inf), axis=1)
-    return inside & (np.arange(inside.shape[1]) == nearest[:, None])
+    nearest = np.argmin(np.where(inside, t.error, np.inf), axis=-1)
+    return inside & (np.arange(inside.shape[-1]) == nearest[..., None])
 
 
 def obstacle_task(scene: Scene, params: ControllerParams, need_gram: bool) -> TaskResult:
@@ -233,7 +237,7 @@ def swarm_task(scene: Scene, params: ControllerParams, need_gram: bool) -> TaskR
         jx = linalg.safe_divide(pairs.dx, pairs.distance, pairs.usable)
         jy = linalg.safe_divide(pairs.dy, pairs.distance, pairs.usable)
         gram = linalg.gram_of_rows(jx, jy)
-    return TaskResult(gram, velocity, scene.heard.any(axis=1))
+    return TaskResult(gram, velocity, scene.heard.any(axis=-1))
 
 
 def collision_task(scene: Scene, params: ControllerParams, need_gram: bool) -> TaskResult:
@@ -254,10 +258,10 @@ def barycentre_task(scene: Scene, params: ControllerParams, need_gram: bool) -> 
     the barycentre is within goal_epsilon of the goal.
     """
     heard = scene.heard
-    count = 1.0 + np.count_nonzero(heard, axis=1)
+    count = 1.0 + np.count_nonzero(heard, axis=-1)
     # Self first, then the neighbours in index order: the same order for every robot, batch or alone.
-    sum_x = scene.p[:, 0] + linalg.ordered_sum(np.where(heard, scene.others[:, 0], 0.0))
-    sum_y = scene.p[:, 1] + linalg.ordered_sum(np.where(heard, scene.others[:, 1], 0.0))
+    sum_x = scene.p[..., 0] + linalg.ordered_sum(np.where(heard, scene.others[:, 0], 0.0))
+    sum_y = scene.p[..., 1] + linalg.ordered_sum(np.where(heard, scene.others[:, 1], 0.0))
     error = Vec2(scene.goal[0] - sum_x / count, scene.goal[1] - sum_y / count)
     active = np.sqrt(error.x * error.x + error.y * error.y) >= params.goal_epsilon
     on = active.astype(float)
