@@ -185,22 +185,32 @@ class Alterations:
 
 class TickPeriod:
     """How long ticks take here, to time retries: a retry sooner than twice the usual tick would only
-    add traffic to a swarm that is merely slow (a big swarm on a busy machine), not one that lost data."""
+    add traffic to a swarm that is merely slow (a big swarm on a busy machine), not one that lost data.
+
+    Only clean ticks (no retry) teach it, as in the world: a lossy stretch must not stretch the period
+    it times its retries by, or each retry would come later than the one before.
+    """
 
     def __init__(self, clock=time.monotonic) -> None:
         self.clock = clock
         self.last: float | None = None
+        self.clean = True
         self.period = 0.0
 
     def start_tick(self) -> None:
-        """Note the start of a tick; the period is a running mean of the last few intervals."""
+        """Note the start of a tick; the period is a running mean of the last few clean intervals."""
         now = self.clock()
-        if self.last is not None:
+        if self.last is not None and self.clean:
             self.period = 0.8 * self.period + 0.2 * (now - self.last) if self.period else now - self.last
         self.last = now
+        self.clean = True
+
+    def retried(self) -> None:
+        """The tick under way needed a retry: its length says nothing about the usual tick."""
+        self.clean = False
 
     def retry_interval(self, floor_s: float) -> float:
-        """The first retry's delay: twice the usual tick, within [floor_s, 10 floor_s], seconds."""
+        """The first retry's delay, seconds (``config.retry_delay`` of the usual tick)."""
         return retry_delay(floor_s, self.period)
 
 
@@ -560,6 +570,7 @@ class RobotNode:
                 self._publish_pose(state)
                 await self._ask_for_poses(missing.tolist())
                 retries += 1  # back off: in a big swarm a slow tick must not become a storm of queries
+                self.tick_period.retried()
                 next_retry = loop.time() + retry_delay(
                     self.options.retransmit_s, self.tick_period.period, retries
                 )

@@ -52,11 +52,15 @@ def describe_machine() -> dict[str, Any]:
 # --- the raw baseline ---------------------------------------------------------------------------------
 
 
-def _raw_session(listen: bool, endpoint: str):
+def _raw_session(listen: bool, endpoint: str, topology: str):
+    """A baseline process's session: in the peer topology the world listens and the robots connect to it
+    (and mesh); in the router topology every process is a client of the router on ``endpoint``."""
     import zenoh
 
     from nsb_swarm.protocol.config import zenoh_config
 
+    if topology == "router":
+        return zenoh.open(zenoh_config(mode="client", connect=[endpoint], multicast=False))
     if listen:
         return zenoh.open(zenoh_config(listen=[endpoint], multicast=False))
     return zenoh.open(zenoh_config(connect=[endpoint], multicast=False))
@@ -68,12 +72,12 @@ def _block_publisher(session, key: str):
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-def _raw_world(endpoint: str, run: str, n: int, ticks: int, sizes: dict, results) -> None:
+def _raw_world(endpoint: str, topology: str, run: str, n: int, ticks: int, sizes: dict, results) -> None:
     """The baseline's world: tick + N states out, N commands in, per tick; puts its result (or the
     reason it has none) on ``results``."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     try:
-        with _raw_session(True, endpoint) as session:
+        with _raw_session(True, endpoint, topology) as session:
             session.declare_subscriber(
                 f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
             )
@@ -146,11 +150,11 @@ def _stop_all(session, key: str, members: set[str], timeout_s: float = 5.0) -> N
         time.sleep(0.1)
 
 
-def _raw_agent(endpoint: str, run: str, i: int, n: int, sizes: dict) -> None:
+def _raw_agent(endpoint: str, topology: str, run: str, i: int, n: int, sizes: dict) -> None:
     """A baseline robot: on state k, pose out, wait for the N-1 other poses of k, command out."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     try:
-        with _raw_session(False, endpoint) as session:
+        with _raw_session(False, endpoint, topology) as session:
             session.declare_subscriber(
                 f"raw/{run}/robot/{i}/state", lambda s: inbox.put(("s", s.payload.to_bytes()))
             )
@@ -303,18 +307,20 @@ def message_sizes(n: int) -> dict[str, int]:
     }
 
 
-def bench_raw(n: int, ticks: int, warmup: int) -> dict[str, Any]:
+def bench_raw(n: int, ticks: int, warmup: int, topology: str = "peer") -> dict[str, Any]:
     """The raw Zenoh baseline with ``n`` robot processes for ``ticks`` ticks."""
     import multiprocessing
 
     results = multiprocessing.get_context("fork").Queue()
     run = new_run_id()
     sizes = message_sizes(n)
-    with Swarm(run_id=run) as swarm:
-        endpoint = swarm.endpoint()
-        world = swarm.start_target("world", _raw_world, (endpoint, run, n, ticks, sizes, results))
+    with Swarm(run_id=run, topology=topology) as swarm:
+        if topology == "router":
+            swarm.start_router()
+        net = (swarm.endpoint(), topology, run)
+        world = swarm.start_target("world", _raw_world, (*net, n, ticks, sizes, results))
         for i in range(n):
-            swarm.start_target(f"robot {i}", _raw_agent, (endpoint, run, i, n, sizes))
+            swarm.start_target(f"robot {i}", _raw_agent, (*net, i, n, sizes))
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
         _watch(swarm, world, sampler, timeout_s=600 + mesh_timeout_s(n))
         out = results.get(timeout=10)
@@ -338,6 +344,8 @@ def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", sett
     sets = [f"--set=robots.count={n}", f"--set=run.horizon={horizon!r}"]
     sets += [f"--set={key}={json.dumps(value)}" for key, value in settings]
     with tempfile.TemporaryDirectory() as out, Swarm(topology=topology) as swarm:
+        if topology == "router":
+            swarm.start_router()
         world = swarm.start_world(["--case", "a", *sets], ["--out", out, "--join-timeout", "120"])
         for i in range(n):
             swarm.start_agent(i)
@@ -377,13 +385,14 @@ def run(args) -> int:
 
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
-    row: dict[str, Any] = {"ticks": ticks}
+    topology = topology_for(n, args.topology)
+    row: dict[str, Any] = {"ticks": ticks, "topology": topology}
     runs = {
-        "raw": lambda: bench_raw(n, ticks, args.warmup),
-        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, args.topology),
+        "raw": lambda: bench_raw(n, ticks, args.warmup, topology),
+        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology),
     }
     if args.compact:
-        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, args.topology, COMPACT_MU)
+        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU)
     for name, measure in runs.items():
         try:
             row[name] = measure()
@@ -398,6 +407,18 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     if "compact_ratio" in row:
         print(_compact_row(n, row), flush=True)
     return row
+
+
+PEER_MESH_MAX = 50
+"""The largest swarm ``--topology auto`` runs as a peer mesh: a mesh of N processes needs N (N - 1) / 2
+sessions, and at N = 100 the baseline's mesh did not form on the 2-core machine within minutes."""
+
+
+def topology_for(n: int, choice: str) -> str:
+    """The topology of the runs at N = ``n`` for the ``--topology`` ``choice``."""
+    if choice != "auto":
+        return choice
+    return "peer" if n <= PEER_MESH_MAX else "router"
 
 
 RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}
@@ -454,9 +475,10 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--topology",
-        choices=("peer", "router"),
-        default="peer",
-        help="topology of the swarm runs (the baseline is always peer; default peer)",
+        choices=("auto", "peer", "router"),
+        default="auto",
+        help=f"topology of every run of a size, baseline included (default auto: peer up to "
+        f"{PEER_MESH_MAX} robots, router above)",
     )
     parser.add_argument(
         "--no-compact",

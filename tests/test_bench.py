@@ -45,7 +45,31 @@ def test_bench_swarm_writes_its_figures(tmp_path):
         assert row[run]["agents"]["rss_mb_mean"] > 0
     assert row["swarm"]["deadline_misses"] == 0
     assert row["swarm"]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
-    assert row["ratio"] > 0
+    assert row["ratio"] > 0 and row["topology"] == "peer"
+
+
+@pytest.mark.network
+@pytest.mark.timeout(180)
+def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
+    out = tmp_path / "swarm.json"
+    _bench(
+        "swarm",
+        "--robots",
+        "3",
+        "--ticks",
+        "20",
+        "--warmup",
+        "5",
+        "--topology",
+        "router",
+        "--no-compact",
+        "--out",
+        str(out),
+    )
+    row = json.loads(out.read_text())["sizes"]["3"]
+    assert row["topology"] == "router"
+    assert row["raw"]["ticks_per_s"] > 0 and row["swarm"]["ticks_per_s"] > 0
+    assert row["swarm"]["deadline_misses"] == 0
 
 
 @pytest.mark.network
@@ -55,7 +79,7 @@ def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_
 
     from nsb_swarm.deploy import bench_swarm
 
-    def no_mesh(n, ticks, warmup):
+    def no_mesh(*args):
         raise RuntimeError("raw baseline: 1 of 3 robots had heard every other robot within 60 s")
 
     monkeypatch.setattr(bench_swarm, "bench_raw", no_mesh)

@@ -52,7 +52,9 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
     got = trajectory(tmp_path)
     assert got["positions"].shape == (2001, 21, 2)
     assert np.array_equal(got["positions"], reference_positions("a", {}))
-    assert world_json(tmp_path)["deadline_misses"] == 0
+    world = world_json(tmp_path)
+    assert world["deadline_misses"] == 0
+    assert sorted(map(int, world["robots"])) == list(range(21))  # every robot's last counters came
 
 
 @pytest.mark.timeout(300)
@@ -65,6 +67,7 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_router(tmp_path):
     got = trajectory(tmp_path)["positions"]
     assert got.shape == (401, 21, 2)
     assert np.array_equal(got, reference_positions("a", _overrides(settings)))
+    assert sorted(map(int, world_json(tmp_path)["robots"])) == list(range(21))
 
 
 @pytest.mark.timeout(300)

@@ -576,7 +576,10 @@ class WorldNode:
     # --- the end ---------------------------------------------------------------------------------------
 
     async def _stop_swarm(self, reason: str) -> None:
-        """Tell every robot to stop and wait (bounded) until their tokens are gone."""
+        """Tell every robot to stop and wait (bounded) until their tokens are gone, and for the last
+        counters of the robots that were there (``TELEMETRY_GRACE_S`` at most once the tokens are gone:
+        a token's withdrawal can overtake the lower-priority telemetry sent just before it)."""
+        reporting = set(np.flatnonzero(self.members.present).tolist())
         self._put(self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control")
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.stop_timeout_s
@@ -586,6 +589,9 @@ class WorldNode:
                 self._put(
                     self.keys.control, Control(kind="stop", reason=reason, stamp=time.time()), "control"
                 )
+        deadline = min(deadline, loop.time() + TELEMETRY_GRACE_S)
+        while reporting - set(self.robot_counters) and loop.time() < deadline:
+            await self._pump(deadline - loop.time())
 
     def _log(self, text: str, level: str = "info", name: str = "world") -> None:
         _LOG.info(text)
@@ -609,6 +615,10 @@ class WorldNode:
             f"deadline misses {self.misses}"
         )
         print(line, end="\n" if final else "", file=sys.stderr, flush=True)
+
+
+TELEMETRY_GRACE_S = 1.0
+"""The longest wait, once the robots have gone, for the last counters of those that have not reported."""
 
 
 def _logged(logs: Sequence[LogEntry], name: str) -> list[dict]:
