@@ -9,19 +9,23 @@ for all N commands. The swarm's overhead is the ratio of the two rates.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import queue
 import struct
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from nsb_swarm.deploy.launch import Swarm, new_run_id
+from nsb_swarm.protocol.config import DEFAULT_LEASE_S
 
 DEFAULT_SIZES = (21, 41, 100)
 HELP = "lockstep ticks per second of the distributed swarm against a raw Zenoh baseline"
@@ -52,7 +56,7 @@ def describe_machine() -> dict[str, Any]:
 # --- the raw baseline ---------------------------------------------------------------------------------
 
 
-def _raw_session(listen: bool, endpoint: str, topology: str):
+def _raw_session(listen: bool, endpoint: str, topology: str, lease_s: float):
     """A baseline process's session: in the peer topology the world listens and the robots connect to it
     (and mesh); in the router topology every process is a client of the router on ``endpoint``."""
     import zenoh
@@ -60,10 +64,12 @@ def _raw_session(listen: bool, endpoint: str, topology: str):
     from nsb_swarm.protocol.config import zenoh_config
 
     if topology == "router":
-        return zenoh.open(zenoh_config(mode="client", connect=[endpoint], multicast=False))
-    if listen:
-        return zenoh.open(zenoh_config(listen=[endpoint], multicast=False))
-    return zenoh.open(zenoh_config(connect=[endpoint], multicast=False))
+        config = zenoh_config(mode="client", connect=[endpoint], lease_s=lease_s)
+    elif listen:
+        config = zenoh_config(listen=[endpoint], lease_s=lease_s)
+    else:
+        config = zenoh_config(connect=[endpoint], lease_s=lease_s)
+    return zenoh.open(config)
 
 
 def _block_publisher(session, key: str):
@@ -72,12 +78,14 @@ def _block_publisher(session, key: str):
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-def _raw_world(endpoint: str, topology: str, run: str, n: int, ticks: int, sizes: dict, results) -> None:
+def _raw_world(
+    endpoint: str, topology: str, lease_s: float, run: str, n: int, ticks: int, sizes: dict, results
+) -> None:
     """The baseline's world: tick + N states out, N commands in, per tick; puts its result (or the
     reason it has none) on ``results``."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     try:
-        with _raw_session(True, endpoint, topology) as session:
+        with _raw_session(True, endpoint, topology, lease_s) as session:
             session.declare_subscriber(
                 f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
             )
@@ -150,11 +158,11 @@ def _stop_all(session, key: str, members: set[str], timeout_s: float = 5.0) -> N
         time.sleep(0.1)
 
 
-def _raw_agent(endpoint: str, topology: str, run: str, i: int, n: int, sizes: dict) -> None:
+def _raw_agent(endpoint: str, topology: str, lease_s: float, run: str, i: int, n: int, sizes: dict) -> None:
     """A baseline robot: on state k, pose out, wait for the N-1 other poses of k, command out."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     try:
-        with _raw_session(False, endpoint, topology) as session:
+        with _raw_session(False, endpoint, topology, lease_s) as session:
             session.declare_subscriber(
                 f"raw/{run}/robot/{i}/state", lambda s: inbox.put(("s", s.payload.to_bytes()))
             )
@@ -206,7 +214,13 @@ def _raw_agent(endpoint: str, topology: str, run: str, i: int, n: int, sizes: di
 
 
 class ProcessSampler:
-    """CPU time and memory of a set of processes, sampled while they run (they exit at the end)."""
+    """CPU time and memory of a set of processes, sampled while they run (they exit at the end).
+
+    Memory is read at most every ``MEMORY_PERIOD_S``: reading a process's unique memory parses its
+    smaps, about 0.2 ms of CPU taken from the swarm being measured, per process and sample.
+    """
+
+    MEMORY_PERIOD_S = 1.0
 
     def __init__(self, pids: dict[str, int]) -> None:
         import psutil
@@ -220,18 +234,24 @@ class ProcessSampler:
         self.cpu: dict[str, float] = {}
         self.rss: dict[str, int] = {}
         self.uss: dict[str, int] = {}
+        self.memory_read = -math.inf
 
     def sample(self) -> None:
-        """Read every process's CPU time so far and its memory now."""
+        """Read every process's CPU time so far and (if due) its memory now."""
         import psutil
 
+        now = time.monotonic()
+        memory_due = now - self.memory_read >= self.MEMORY_PERIOD_S
+        if memory_due:
+            self.memory_read = now
         for name, proc in self.procs.items():
             try:
                 times = proc.cpu_times()
                 self.cpu[name] = times.user + times.system
-                memory = proc.memory_full_info()
-                self.rss[name] = max(self.rss.get(name, 0), memory.rss)
-                self.uss[name] = max(self.uss.get(name, 0), memory.uss)
+                if memory_due or name not in self.rss:
+                    memory = proc.memory_full_info()
+                    self.rss[name] = max(self.rss.get(name, 0), memory.rss)
+                    self.uss[name] = max(self.uss.get(name, 0), memory.uss)
             except psutil.Error:
                 continue
 
@@ -307,7 +327,9 @@ def message_sizes(n: int) -> dict[str, int]:
     }
 
 
-def bench_raw(n: int, ticks: int, warmup: int, topology: str = "peer") -> dict[str, Any]:
+def bench_raw(
+    n: int, ticks: int, warmup: int, topology: str = "peer", lease_s: float | None = None
+) -> dict[str, Any]:
     """The raw Zenoh baseline with ``n`` robot processes for ``ticks`` ticks."""
     import multiprocessing
 
@@ -317,7 +339,7 @@ def bench_raw(n: int, ticks: int, warmup: int, topology: str = "peer") -> dict[s
     with Swarm(run_id=run, topology=topology) as swarm:
         if topology == "router":
             swarm.start_router()
-        net = (swarm.endpoint(), topology, run)
+        net = (swarm.endpoint(), topology, lease_s or timing_for(n).lease_s, run)
         world = swarm.start_target("world", _raw_world, (*net, n, ticks, sizes, results))
         for i in range(n):
             swarm.start_target(f"robot {i}", _raw_agent, (*net, i, n, sizes))
@@ -334,8 +356,11 @@ def bench_raw(n: int, ticks: int, warmup: int, topology: str = "peer") -> dict[s
     }
 
 
-def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", settings=()) -> dict[str, Any]:
+def bench_lockstep(
+    n: int, ticks: int, warmup: int, topology: str = "peer", settings=(), timing: Timing | None = None
+) -> dict[str, Any]:
     """The real swarm (launcher, world and robot processes) with ``n`` robots for ``ticks`` ticks."""
+    timing = timing or timing_for(n)
     from nsb_swarm.world.scenario import load_case
 
     overrides = {"robots.count": n, **dict(settings)}
@@ -343,12 +368,14 @@ def bench_lockstep(n: int, ticks: int, warmup: int, topology: str = "peer", sett
     horizon = ticks * scenario.dt
     sets = [f"--set=robots.count={n}", f"--set=run.horizon={horizon!r}"]
     sets += [f"--set={key}={json.dumps(value)}" for key, value in settings]
-    with tempfile.TemporaryDirectory() as out, Swarm(topology=topology) as swarm:
+    common = ["--lease", str(timing.lease_s), "--retransmit", str(timing.retransmit_s)]
+    with tempfile.TemporaryDirectory() as out, Swarm(topology=topology, extra=common) as swarm:
         if topology == "router":
             swarm.start_router()
-        world = swarm.start_world(["--case", "a", *sets], ["--out", out, "--join-timeout", "120"])
+        world_args = ["--out", out, "--join-timeout", "120", "--deadline", str(timing.deadline_s)]
+        world = swarm.start_world(["--case", "a", *sets], world_args)
         for i in range(n):
-            swarm.start_agent(i)
+            swarm.start_agent(i, ["--pose-deadline", str(timing.deadline_s)])
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
         _watch(swarm, world, sampler, timeout_s=900)
         network = json.loads((Path(out) / "world.json").read_text())
@@ -386,7 +413,7 @@ def run(args) -> int:
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
     topology = topology_for(n, args.topology)
-    row: dict[str, Any] = {"ticks": ticks, "topology": topology}
+    row: dict[str, Any] = {"ticks": ticks, "topology": topology, "timing": dataclasses.asdict(timing_for(n))}
     runs = {
         "raw": lambda: bench_raw(n, ticks, args.warmup, topology),
         "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology),
@@ -419,6 +446,30 @@ def topology_for(n: int, choice: str) -> str:
     if choice != "auto":
         return choice
     return "peer" if n <= PEER_MESH_MAX else "router"
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The swarm's timing flags for a run: ``--lease`` (baseline too), ``--retransmit``, and the world's
+    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
+
+    lease_s: float
+    retransmit_s: float
+    deadline_s: float
+
+
+DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)
+"""The commands' own defaults."""
+
+BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
+"""Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
+drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
+cap re-sends to every robot on every tick."""
+
+
+def timing_for(n: int) -> Timing:
+    """The timing of the runs at N = ``n``."""
+    return DEFAULT_TIMING if n <= PEER_MESH_MAX else BIG_SWARM_TIMING
 
 
 RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}

@@ -100,8 +100,9 @@ class Message:
         return msg
 
     def _validate(self, values: Mapping[str, Any]) -> None:
+        fields = self.__dict__  # frozen: the fields are set here, once, and never again
         for name, kind in _kinds(type(self)):
-            object.__setattr__(self, name, kind.coerce(name, values[name]))
+            fields[name] = kind.coerce(name, values[name])
         self._check()
 
     def _check(self) -> None:
