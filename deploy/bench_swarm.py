@@ -46,11 +46,15 @@ robot hears only its neighbourhood (the key-expression neighbourhood is exact, n
 
 def describe_machine() -> dict[str, Any]:
     """The controller benchmark's machine description plus the Zenoh version."""
-    import zenoh
+    from importlib.metadata import PackageNotFoundError, version
 
     from nsb_swarm.deploy.bench_controller import machine
 
-    return {**machine(), "zenoh": getattr(zenoh, "__version__", "unknown")}
+    try:
+        zenoh = version("eclipse-zenoh")
+    except PackageNotFoundError:
+        zenoh = "unknown"
+    return {**machine(), "zenoh": zenoh}
 
 
 # --- the raw baseline ---------------------------------------------------------------------------------
