@@ -45,6 +45,8 @@ from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultSpec, FaultyTransport, ScheduledFault, ScheduledFaults, is_active
 from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
+    POSITION_BOUND_M,
+    RANGE_CHECK,
     Command,
     Control,
     Pose,
@@ -52,6 +54,7 @@ from nsb_swarm.protocol.messages import (
     Telemetry,
     decode_scenario,
     encode,
+    plausible,
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
@@ -466,15 +469,19 @@ class RobotNode:
         self.counts["world_returns"] += 1
 
     def _decode_timed(self, stream: str, item: Sample, cls: type, robot_id: int):
-        """Decode a state or pose, refusing (as invalid) one whose time is not its tick's."""
+        """Decode a state or pose, refusing (as invalid) one whose time is not its tick's or whose
+        position is not ``plausible``."""
         stats = self.stats[stream]
         message = stats.decode_or_count(item.payload, cls, self.n, key=item.key, robot_id=robot_id)
-        if message is None or on_the_clock(message.tick, message.t, self.scenario.dt):
-            return message
-        stats.received -= 1
-        stats.invalid += 1
-        stats.invalid_by_kind[CLOCK_CHECK] += 1
-        return None
+        if message is None:
+            return None
+        if not on_the_clock(message.tick, message.t, self.scenario.dt):
+            stats.refuse(CLOCK_CHECK, f"a message on {item.key} whose time is not its tick's")
+            return None
+        if not plausible(message.position):
+            stats.refuse(RANGE_CHECK, f"a message on {item.key} placing a robot beyond {POSITION_BOUND_M} m")
+            return None
+        return message
 
     def _handle_state(self, item: Sample) -> None:
         state = self._decode_timed("state", item, SensedState, self.i)

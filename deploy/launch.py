@@ -16,6 +16,7 @@ import signal
 import socket
 import sys
 import time
+import traceback
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -55,6 +56,12 @@ def _child(argv: list[str]) -> None:
     code = 1
     try:
         code = main(argv)
+    except SystemExit as done:  # argparse and friends: their code, their message already printed
+        code = done.code if isinstance(done.code, int) else 1
+    except KeyboardInterrupt:
+        code = 130
+    except BaseException:  # os._exit below would swallow the traceback: say what went wrong first
+        traceback.print_exc()
     finally:
         sys.stdout.flush()
         sys.stderr.flush()

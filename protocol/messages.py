@@ -31,7 +31,9 @@ from nsb_swarm.protocol.codec import (
 from nsb_swarm.protocol.keys import PROTOCOL_VERSION
 
 __all__ = [
+    "POSITION_BOUND_M",
     "PROTOCOL_VERSION",
+    "RANGE_CHECK",
     "Command",
     "Control",
     "CONTROL_KINDS",
@@ -47,6 +49,7 @@ __all__ = [
     "encode",
     "encode_scenario",
     "encode_sensed_states",
+    "plausible",
 ]
 
 CONTROL_KINDS = ("start", "stop", "pause", "resume")
@@ -272,6 +275,20 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = {
     cls.TYPE: cls for cls in (SensedState, Pose, Command, Tick, Control, Telemetry)
 }
 """Every message class by its wire tag."""
+
+
+POSITION_BOUND_M = 1e9
+"""Receivers refuse a position (and the world a command that would lead to one) this far from the
+origin or further, in metres, on either axis: a million kilometres can only be damage that still
+decodes, and a robot acting on it would overflow (its distances squared) or drive others there."""
+
+RANGE_CHECK = "range"
+"""``StreamStats.invalid_by_kind`` class of a message refused for a position beyond ``POSITION_BOUND_M``."""
+
+
+def plausible(position: np.ndarray) -> bool:
+    """Whether ``position`` (metres) is within ``POSITION_BOUND_M`` of the origin on both axes."""
+    return bool((np.abs(position) < POSITION_BOUND_M).all())
 
 
 def encode(msg: Message) -> bytes:

@@ -88,6 +88,14 @@ class StreamStats:
         self.received += 1
         return msg
 
+    def refuse(self, kind: str, line: str) -> None:
+        """Count a message ``decode_or_count`` received as invalid after all, for a check of the
+        receiver's own (class ``kind``), and warn with ``line`` (rate limited)."""
+        self.received -= 1
+        self.invalid += 1
+        self.invalid_by_kind[kind] += 1
+        self._warn(f"{self.name}: dropped {line}")
+
     def _warn(self, line: str) -> None:
         now = self._clock()
         if self._last_warning is not None and now - self._last_warning < self._warn_interval_s:

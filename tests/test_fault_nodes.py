@@ -42,7 +42,15 @@ from nsb_swarm.protocol.faults import (
 )
 from nsb_swarm.protocol.keys import Keys
 from nsb_swarm.protocol.memory_transport import MemoryBus, MemoryTransport
-from nsb_swarm.protocol.messages import Pose, SensedState, decode, encode
+from nsb_swarm.protocol.messages import (
+    POSITION_BOUND_M,
+    Command,
+    Pose,
+    SensedState,
+    decode,
+    encode,
+    plausible,
+)
 from nsb_swarm.protocol.transport import TransportWrapper
 from nsb_swarm.world.node import Membership, WorldFaults, WorldNode, WorldOptions
 from nsb_swarm.world.recording import RunRecorder, read_recording
@@ -330,6 +338,29 @@ async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_
     assert counters[2]["state.invalid"] == 1
     assert on_the_clock(100, 10.0, 0.1) and on_the_clock(3, 0.30000000000000004, 0.1)
     assert not on_the_clock(101, 10.0, 0.1)
+
+
+async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody():
+    """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
+    sc = scenario(horizon=2.0)
+    harness = Harness(sc)
+    forger = MemoryTransport(harness.bus)
+    pose = Pose(robot_id=1, tick=10, t=1.0, position=[1e12, 0.0], stamp=0.0)
+    command = Command(
+        0, 10, [1e300, 0.0], [True, True, True], 0.0, 1.0, False, False, 20, 0.0, False, None, 0.0
+    )
+
+    def forge(tick: int, t: float) -> None:
+        if tick == 10:  # before the tick's state: both come first, ahead of the genuine ones
+            forger.put(KEYS.pose(1), encode(pose), "pose")
+            forger.put(KEYS.command(0), encode(command), "command")
+
+    result = await harness.play(harness.world(tick_listeners=[forge]))
+    forger.close()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    assert all(counters["pose.invalid"] == 1 for i, counters in result.robot_counters.items() if i != 1)
+    assert result.stats["command"]["invalid"] == 1
+    assert plausible(np.array([-9.9e8, 9.9e8])) and not plausible(np.array([0.0, -POSITION_BOUND_M]))
 
 
 async def test_a_partition_keeps_the_halves_apart_without_deadline_misses_then_heals():

@@ -42,6 +42,8 @@ from nsb_swarm.protocol.config import retry_delay
 from nsb_swarm.protocol.faults import FaultyTransport, ScheduledFault, ScheduledFaults, first_tick
 from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
+    POSITION_BOUND_M,
+    RANGE_CHECK,
     Command,
     Control,
     Telemetry,
@@ -49,6 +51,7 @@ from nsb_swarm.protocol.messages import (
     encode,
     encode_scenario,
     encode_sensed_states,
+    plausible,
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
@@ -334,6 +337,12 @@ class WorldNode:
             return
         if command.robot_id != self.robot_of(item.key) or not self._fresh(command):
             self.stats["command"].dropped += 1
+            return
+        if not plausible(self.builder.positions[command.robot_id] + self.scenario.dt * command.velocity):
+            # a velocity that takes the robot beyond any arena can only be damage: it holds still instead
+            self.stats["command"].refuse(
+                RANGE_CHECK, f"a command on {item.key} driving beyond {POSITION_BOUND_M} m"
+            )
             return
         self.commands[command.robot_id] = command
 
