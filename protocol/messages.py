@@ -287,8 +287,10 @@ RANGE_CHECK = "range"
 
 
 def plausible(position: np.ndarray) -> bool:
-    """Whether ``position`` (metres) is within ``POSITION_BOUND_M`` of the origin on both axes."""
-    return bool((np.abs(position) < POSITION_BOUND_M).all())
+    """Whether ``position`` (metres, shape (2,)) is within ``POSITION_BOUND_M`` of the origin on both
+    axes (checked on Python floats: a robot checks every pose it hears)."""
+    x, y = position.tolist()
+    return abs(x) < POSITION_BOUND_M and abs(y) < POSITION_BOUND_M
 
 
 def encode(msg: Message) -> bytes:
