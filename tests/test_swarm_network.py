@@ -169,6 +169,17 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
     ]
 
 
+def _await_robot_tokens(session, keys: Keys, count: int, timeout_s: float = 60.0) -> None:
+    """Until ``session`` sees ``count`` robot tokens: directly, so it is linked to every robot."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        replies = session.liveliness().get(keys.robots_alive, timeout=1.0)
+        if sum(reply.ok is not None for reply in replies) >= count:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"fewer than {count} robot tokens seen within {timeout_s} s")
+
+
 @pytest.mark.timeout(240)
 def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_path):
     settings = [*SMALL, "run.horizon=30.0"]
@@ -177,7 +188,7 @@ def test_foreign_garbage_is_counted_and_dropped_and_the_run_is_unchanged(tmp_pat
         keys = Keys(manifest["run_id"])
         conf = zenoh_config(connect=[manifest["endpoint"]], multicast=False, lease_s=1.0)
         with zenoh.open(conf) as session:
-            time.sleep(2.0)
+            _await_robot_tokens(session, keys, 9)  # every robot listens (its token comes last)
             for _ in range(20):
                 for key, payload in _garbage(keys):
                     session.put(key, payload)
