@@ -41,7 +41,7 @@ import numpy as np
 
 from nsb_swarm.agent.controller import ControlOutput, robot_velocity
 from nsb_swarm.protocol.bridge import Inbox, InboxClosedError
-from nsb_swarm.protocol.config import retry_delay
+from nsb_swarm.protocol.config import UsualTick
 from nsb_swarm.protocol.faults import FaultSpec, FaultyTransport, ScheduledFault, ScheduledFaults, is_active
 from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
@@ -81,7 +81,8 @@ class AgentOptions:
         mode: ``"lockstep"`` (wait for the neighbours' poses of each tick) or ``"realtime"``.
         pose_deadline_s: lockstep: the longest wait for the neighbours' poses of one tick, seconds.
         retransmit_s: lockstep: while waiting, re-publish the own pose and ask for the missing
-            neighbours' latched poses this often, seconds.
+            neighbours' latched poses after a retry delay (``config.retry_delay``) of at least this
+            long, seconds.
         startup_timeout_s: the longest wait for the world's scenario, seconds.
         world_timeout_s: how long the robot waits for a world that has gone (it may be restarted and
             resume) before it gives up, seconds.
@@ -187,24 +188,26 @@ class Alterations:
 
 
 class TickPeriod:
-    """How long ticks take here, to time retries: a retry sooner than twice the usual tick would only
-    add traffic to a swarm that is merely slow (a big swarm on a busy machine), not one that lost data.
-
-    Only clean ticks (no retry) teach it, as in the world: a lossy stretch must not stretch the period
-    it times its retries by, or each retry would come later than the one before.
-    """
+    """How long ticks take here, start to start, to time retries: a retry sooner than twice the usual tick
+    would only add traffic to a swarm that is merely slow (a big swarm on a busy machine), not one that
+    lost data. Only clean ticks (no retry) teach it (``config.UsualTick``), as in the world."""
 
     def __init__(self, clock=time.monotonic) -> None:
         self.clock = clock
         self.last: float | None = None
         self.clean = True
-        self.period = 0.0
+        self.usual = UsualTick()
+
+    @property
+    def period(self) -> float:
+        """The usual tick, s (0 before the first clean one)."""
+        return self.usual.period
 
     def start_tick(self) -> None:
-        """Note the start of a tick; the period is a running mean of the last few clean intervals."""
+        """Note the start of a tick; the interval since the last start teaches the period if it was clean."""
         now = self.clock()
         if self.last is not None and self.clean:
-            self.period = 0.8 * self.period + 0.2 * (now - self.last) if self.period else now - self.last
+            self.usual.learn(now - self.last)
         self.last = now
         self.clean = True
 
@@ -212,9 +215,10 @@ class TickPeriod:
         """The tick under way needed a retry: its length says nothing about the usual tick."""
         self.clean = False
 
-    def retry_interval(self, floor_s: float) -> float:
-        """The first retry's delay, seconds (``config.retry_delay`` of the usual tick)."""
-        return retry_delay(floor_s, self.period)
+    def retry_interval(self, floor_s: float, retries: int = 0) -> float:
+        """The delay before the next retry, after ``retries`` of them this tick, seconds
+        (``config.retry_delay`` of the usual tick)."""
+        return self.usual.retry_delay(floor_s, retries)
 
 
 class NeighbourTable:
@@ -498,10 +502,8 @@ class RobotNode:
             self.counts["commands_resent"] += 1
 
     def _handle_pose(self, item: Sample) -> None:
-        robot = self.robot_of(item.key)
-        if robot == self.i:
-            return  # our own pose, heard through the swarm-wide subscription
-        pose = self._decode_timed("pose", item, Pose, robot)
+        # (never our own: PoseSubscriptions keeps it out of the swarm-wide subscription)
+        pose = self._decode_timed("pose", item, Pose, self.robot_of(item.key))
         if pose is not None and not self.table.update(pose):
             self.stats["pose"].dropped += 1  # an older or repeated pose
 
@@ -578,9 +580,7 @@ class RobotNode:
                 await self._ask_for_poses(missing.tolist())
                 retries += 1  # back off: in a big swarm a slow tick must not become a storm of queries
                 self.tick_period.retried()
-                next_retry = loop.time() + retry_delay(
-                    self.options.retransmit_s, self.tick_period.period, retries
-                )
+                next_retry = loop.time() + self.tick_period.retry_interval(self.options.retransmit_s, retries)
             await self._next_events(timeout=min(deadline, next_retry) - loop.time(), poses=missing.size)
 
     def _missing(self, state: SensedState) -> np.ndarray:

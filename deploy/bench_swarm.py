@@ -57,6 +57,25 @@ def describe_machine() -> dict[str, Any]:
     return {**machine(), "zenoh": zenoh}
 
 
+@dataclass(frozen=True)
+class Timing:
+    """The swarm's timing flags for a run: ``--lease`` (baseline too), ``--retransmit``, and the world's
+    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
+
+    lease_s: float
+    retransmit_s: float
+    deadline_s: float
+
+
+DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)
+"""The commands' own defaults."""
+
+BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
+"""Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
+drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
+cap re-sends to every robot on every tick."""
+
+
 # --- the raw baseline ---------------------------------------------------------------------------------
 
 
@@ -332,9 +351,9 @@ def message_sizes(n: int) -> dict[str, int]:
 
 
 def bench_raw(
-    n: int, ticks: int, warmup: int, topology: str = "peer", lease_s: float | None = None
+    n: int, ticks: int, warmup: int, topology: str = "peer", timing: Timing = DEFAULT_TIMING
 ) -> dict[str, Any]:
-    """The raw Zenoh baseline with ``n`` robot processes for ``ticks`` ticks."""
+    """The raw Zenoh baseline with ``n`` robot processes for ``ticks`` ticks (``timing``: its lease)."""
     import multiprocessing
 
     results = multiprocessing.get_context("fork").Queue()
@@ -343,7 +362,7 @@ def bench_raw(
     with Swarm(run_id=run, topology=topology) as swarm:
         if topology == "router":
             swarm.start_router()
-        net = (swarm.endpoint(), topology, lease_s or timing_for(n).lease_s, run)
+        net = (swarm.endpoint(), topology, timing.lease_s, run)
         world = swarm.start_target("world", _raw_world, (*net, n, ticks, sizes, results))
         for i in range(n):
             swarm.start_target(f"robot {i}", _raw_agent, (*net, i, n, sizes))
@@ -361,10 +380,9 @@ def bench_raw(
 
 
 def bench_lockstep(
-    n: int, ticks: int, warmup: int, topology: str = "peer", settings=(), timing: Timing | None = None
+    n: int, ticks: int, warmup: int, topology: str = "peer", settings=(), timing: Timing = DEFAULT_TIMING
 ) -> dict[str, Any]:
     """The real swarm (launcher, world and robot processes) with ``n`` robots for ``ticks`` ticks."""
-    timing = timing or timing_for(n)
     from nsb_swarm.world.scenario import load_case
 
     overrides = {"robots.count": n, **dict(settings)}
@@ -416,14 +434,14 @@ def run(args) -> int:
 
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
-    topology = topology_for(n, args.topology)
-    row: dict[str, Any] = {"ticks": ticks, "topology": topology, "timing": dataclasses.asdict(timing_for(n))}
+    topology, timing = topology_for(n, args.topology), timing_for(n)
+    row: dict[str, Any] = {"ticks": ticks, "topology": topology, "timing": dataclasses.asdict(timing)}
     runs = {
-        "raw": lambda: bench_raw(n, ticks, args.warmup, topology),
-        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology),
+        "raw": lambda: bench_raw(n, ticks, args.warmup, topology, timing),
+        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing),
     }
     if args.compact:
-        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU)
+        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU, timing)
     for name, measure in runs.items():
         try:
             row[name] = measure()
@@ -450,25 +468,6 @@ def topology_for(n: int, choice: str) -> str:
     if choice != "auto":
         return choice
     return "peer" if n <= PEER_MESH_MAX else "router"
-
-
-@dataclass(frozen=True)
-class Timing:
-    """The swarm's timing flags for a run: ``--lease`` (baseline too), ``--retransmit``, and the world's
-    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
-
-    lease_s: float
-    retransmit_s: float
-    deadline_s: float
-
-
-DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)
-"""The commands' own defaults."""
-
-BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
-"""Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
-drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
-cap re-sends to every robot on every tick."""
 
 
 def timing_for(n: int) -> Timing:

@@ -185,7 +185,8 @@ def _add_retransmit(parser: argparse.ArgumentParser, what: str) -> None:
         type=float,
         default=0.1,
         metavar="S",
-        help=f"lockstep: while waiting, {what} this often, s (default 0.1)",
+        help=f"lockstep: while waiting, {what} after a retry delay of twice the usual tick, at least "
+        "this long and backing off, s (default 0.1)",
     )
 
 

@@ -234,6 +234,23 @@ def stream_qos(mode: str, stream: str) -> StreamQoS:
     return QOS[mode][stream]
 
 
+class UsualTick:
+    """How long a tick usually takes, s: a running mean that only ticks needing no retry teach (a lossy
+    stretch must not lengthen the delay retries are timed by). World and robots time their retries by it.
+    """
+
+    def __init__(self) -> None:
+        self.period = 0.0
+
+    def learn(self, seconds: float) -> None:
+        """Fold in one clean tick's length, s."""
+        self.period = 0.8 * self.period + 0.2 * seconds if self.period else seconds
+
+    def retry_delay(self, floor_s: float, retries: int = 0) -> float:
+        """``retry_delay`` of this usual tick."""
+        return retry_delay(floor_s, self.period, retries)
+
+
 def retry_delay(floor_s: float, usual_s: float, retries: int = 0) -> float:
     """Delay before a retry, seconds: twice the usual tick ``usual_s``, doubled with every retry already
     made, never below ``floor_s`` nor above 10 ``floor_s`` (so a lost message still costs little)."""

@@ -125,6 +125,9 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
+_NEIGHBOURS_RULE = "field 'neighbours' must be ascending ids other than the robot's own"
+
+
 @dataclass(frozen=True, eq=False)
 class SensedState(Message):
     """World -> robot i, once per tick: what robot i senses at tick k.
@@ -154,7 +157,7 @@ class SensedState(Message):
 
     def _check(self) -> None:
         if self.robot_id in self.neighbours or (np.diff(self.neighbours) <= 0).any():
-            raise ProtocolError("field 'neighbours' must be ascending ids other than the robot's own")
+            raise ProtocolError(_NEIGHBOURS_RULE)
         self._check_sizes(self.obstacles, self.d_o)
 
     @staticmethod
@@ -341,7 +344,7 @@ def encode_sensed_states(
     neighbours = Array((positions.shape[0],) * 2, np.bool_).coerce("neighbours", neighbours)
     SensedState._check_sizes(obstacles, d_o)
     if neighbours.diagonal().any():
-        raise ProtocolError("field 'neighbours' must be ascending ids other than the robot's own")
+        raise ProtocolError(_NEIGHBOURS_RULE)
     envelope = {"v": PROTOCOL_VERSION, "type": SensedState.TYPE}
     states = {}
     for i in np.asarray(robots, dtype=np.int64).tolist():

@@ -13,10 +13,10 @@ Membership is liveliness: a robot whose token goes is no longer live; its body s
 is reported to the others as an obstacle. A robot whose token comes back is live again from the next tick,
 where its body stood, and its body is no longer an obstacle.
 
-Recovery (lockstep): while it waits for commands the world sends the state again, every
-``retransmit_s``, to each live robot whose command has not come; a robot that already answered sends its
-command again. A world that crashed is replaced by one that ``restore``s the recording it left and goes
-on from the next tick.
+Recovery (lockstep): while it waits for commands the world sends the state again, after each retry delay
+(``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off), to each live robot
+whose command has not come; a robot that already answered sends its command again. A world that
+crashed is replaced by one that ``restore``s the recording it left and goes on from the next tick.
 
 Faults (``WorldFaults``): the world switches the message faults aimed at it on its ``FaultyTransport`` by
 tick, and logs every fault of the schedule as it starts and ends in this process (``fault_log``, and the
@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nsb_swarm.protocol.bridge import Inbox
-from nsb_swarm.protocol.config import retry_delay
+from nsb_swarm.protocol.config import UsualTick
 from nsb_swarm.protocol.faults import FaultyTransport, ScheduledFault, ScheduledFaults, first_tick
 from nsb_swarm.protocol.keys import Keys, RobotIds
 from nsb_swarm.protocol.messages import (
@@ -91,8 +91,8 @@ class WorldOptions:
         command_deadline_s: lockstep: the longest wait for the commands of one tick, s.
         first_tick_deadline_s: lockstep: the same for the first tick a world plays (tick 0, or the first
             after a resume), while the links between robots still form, s.
-        retransmit_s: lockstep: while waiting, send the state again this often to each live robot whose
-            command has not come, s.
+        retransmit_s: lockstep: while waiting, send the state again to each live robot whose command has
+            not come after a retry delay (``config.retry_delay``) of at least this long, s.
         realtime_factor: realtime: simulated seconds per wall-clock second.
         stop_timeout_s: at the end, the longest wait for the robots to withdraw their tokens, s.
         progress: print a progress line (tick, live robots, robots arrived) on stderr.
@@ -209,7 +209,7 @@ class WorldNode:
                 view of world.live); ``write_protocol`` is optional.
             faults: the schedule to log and the message faults to apply.
             tick_listeners: called with (tick, simulated time in s) when a tick starts and, lockstep,
-                every ``retransmit_s`` while it waits (the tick file of ``deploy.processes``).
+                at every re-send while it waits (the tick file of ``deploy.processes``).
 
         Raises:
             ValueError: unknown mode.
@@ -246,7 +246,7 @@ class WorldNode:
         self.tick = 0
         self.resumed_from: int | None = None
         self.misses = 0
-        self.tick_time = 0.0
+        self.usual_tick = UsualTick()
         self.tick_started: list[float] = []
         self.bodies: dict[int, np.ndarray] = {}
         self.stop_reason = ""
@@ -555,19 +555,18 @@ class WorldNode:
             )
             deadline = loop.time() + budget
             retries = 0
-            retry = loop.time() + retry_delay(self.options.retransmit_s, self.tick_time)
+            retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
             while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
                     self._resend_states(waiting)
                     self._tell_listeners()
                     retries += 1  # back off: a slow tick must not turn into a storm of re-sends
-                    retry = loop.time() + retry_delay(self.options.retransmit_s, self.tick_time, retries)
+                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, retries)
                 await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
             self._integrate(zero_order_hold=False)
             self._progress()
             if not retries:  # the usual tick, so that re-sends start when a tick is late, not merely slow
-                took = loop.time() - (deadline - budget)
-                self.tick_time = 0.8 * self.tick_time + 0.2 * took if self.tick_time else took
+                self.usual_tick.learn(loop.time() - (deadline - budget))
 
     async def _realtime(self) -> None:
         loop = asyncio.get_running_loop()
