@@ -10,10 +10,18 @@ comparisons). No LAPACK routine is called: a stacked np.linalg call may round di
 one, while an elementwise formula gives every robot the same bits whether it is computed alone or in a
 batch of a thousand. Stacks of matrices are held as their three components (``Sym2``), each an array of
 any common shape (the leading robot axis and whatever follows).
+
+One robot evaluated alone has no robot axis, and its per-robot values are then plain Python floats and
+bools: the elementwise primitives below (``sqrt``, ``divide``, ``clamp_at_zero``, ``safe_divide``,
+``and_not``, ``as_float``) compute those with Python arithmetic, which performs the same IEEE 754 binary64
+operations as numpy (correctly rounded + - * / and sqrt, no fused multiply-add) several times faster than
+numpy does on scalars. Anything else (arrays, numpy scalars, 0-d arrays) takes the numpy path, so the
+formulas are written once and a mixture of both kinds is still exact.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -46,21 +54,27 @@ def ordered_sum(values: np.ndarray, axis: int = -1) -> np.ndarray:
     whatever the shape. Seeding with +0.0 makes entries that are exactly zero (of either sign) change
     nothing wherever they sit, so padding a reduction with zeros never alters its bits.
 
-    Two evaluations of that same order: a cumulative sum for narrow stacks (a single robot), a loop
-    over the summed axis, vectorised across the rest, for wide ones (a whole swarm), where it is several
-    times faster. They give identical bits; the + 0.0 after the cumulative sum turns a sum of negative
-    zeros into +0.0, as the seed does in the loop.
+    Three evaluations of that same order: a Python loop for a single row (one robot's sum, returned as
+    a Python float), a cumulative sum for narrow stacks, a loop over the summed axis, vectorised across
+    the rest, for wide ones (a whole swarm), where it is several times faster. They give identical bits;
+    the + 0.0 after the cumulative sum turns a sum of negative zeros into +0.0, as the seed does in the
+    loops.
 
     Args:
         values: finite numbers; masked entries must already be exactly zero.
         axis: the axis to reduce.
 
     Returns:
-        The sums, with ``axis`` removed (zeros when the axis is empty).
+        The sums, with ``axis`` removed (zeros when the axis is empty); a Python float for a 1-d input.
     """
     length = values.shape[axis]
     if length == 0:
         return np.zeros(np.delete(values.shape, axis))
+    if values.ndim == 1:  # one robot's sum: the same additions on Python floats, a Python float
+        total = 0.0
+        for value in values.tolist():
+            total += value
+        return total
     if values.size < _LOOP_MIN_WIDTH * length:
         return np.cumsum(values, axis=axis).take(-1, axis=axis) + 0.0
     rows = np.moveaxis(values, axis, 0)
@@ -127,7 +141,7 @@ def null_apply(projector: Sym2, v: Vec2) -> Vec2:
 
 def determinant(g: Sym2) -> np.ndarray:
     """det G, clamped at 0: a PSD Gram matrix has none below, only rounding puts it there."""
-    return np.maximum(g.xx * g.yy - g.xy * g.xy, 0.0)
+    return clamp_at_zero(g.xx * g.yy - g.xy * g.xy)
 
 
 def eigenvalues(g: Sym2) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +158,7 @@ def _eigen(g: Sym2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """l1, l2 (see ``eigenvalues``) and det G."""
     half_sum = 0.5 * (g.xx + g.yy)
     half_diff = 0.5 * (g.xx - g.yy)
-    l1 = half_sum + np.sqrt(half_diff * half_diff + g.xy * g.xy)
+    l1 = half_sum + sqrt(half_diff * half_diff + g.xy * g.xy)
     det = determinant(g)
     return l1, safe_divide(det, l1, l1 > 0.0), det
 
@@ -164,7 +178,7 @@ def _spectrum(g: Sym2, tolerance: float) -> _Spectrum:
     l1, l2, det = _eigen(g)
     nonzero = l1 > 0.0
     full_rank = nonzero & (l2 >= tolerance * tolerance * l1)
-    return _Spectrum(l1, l2, det, full_rank, nonzero & ~full_rank)
+    return _Spectrum(l1, l2, det, full_rank, and_not(nonzero, full_rank))
 
 
 def _top_projector(g: Sym2, spectrum: _Spectrum, scale: np.ndarray) -> Sym2:
@@ -212,7 +226,7 @@ def svd_projector(g: Sym2, tolerance: float) -> Sym2:
     """
     spectrum = _spectrum(g, tolerance)
     top = _top_projector(g, spectrum, safe_divide(1.0, spectrum.l1 - spectrum.l2, spectrum.rank_one))
-    identity_part = spectrum.full_rank.astype(float)
+    identity_part = as_float(spectrum.full_rank)
     return Sym2(top.xx + identity_part, top.xy, top.yy + identity_part)
 
 
@@ -228,7 +242,7 @@ def dls_pinv(g: Sym2, damping: float) -> Sym2:
         (G + k^2 I)^-1.
     """
     k2 = damping * damping
-    inv_det = 1.0 / _damped_determinant(g, k2)
+    inv_det = divide(1.0, _damped_determinant(g, k2))
     return Sym2((g.yy + k2) * inv_det, -g.xy * inv_det, (g.xx + k2) * inv_det)
 
 
@@ -245,7 +259,7 @@ def dls_projector(g: Sym2, damping: float) -> Sym2:
     """
     k2 = damping * damping
     det_g = determinant(g)
-    inv_det = 1.0 / _damped_determinant(g, k2)
+    inv_det = divide(1.0, _damped_determinant(g, k2))
     return Sym2((det_g + k2 * g.xx) * inv_det, k2 * g.xy * inv_det, (det_g + k2 * g.yy) * inv_det)
 
 
@@ -300,9 +314,45 @@ def safe_divide(numerator: np.ndarray | float, denominator: np.ndarray, valid: n
     Args:
         numerator: dividends, of the denominator's shape or broadcastable to it.
         denominator: divisors, nonzero and finite where ``valid``.
-        valid: bool, broadcastable to the denominator's shape.
+        valid: bool, broadcastable to the denominator's shape (a Python bool: one robot's scalars).
 
     Returns:
         The quotients, of the denominator's shape.
     """
-    return np.divide(numerator, denominator, out=np.zeros(denominator.shape), where=valid)
+    if type(valid) is bool:
+        return divide(numerator, denominator) if valid else 0.0
+    return np.divide(numerator, denominator, out=np.zeros(np.shape(denominator)), where=valid)
+
+
+def divide(numerator: np.ndarray | float, denominator: np.ndarray | float) -> np.ndarray | float:
+    """numerator / denominator with IEEE results (inf or nan, and numpy's warning) for a zero divisor,
+    where Python's own float division would raise."""
+    if type(denominator) is float and denominator == 0.0:
+        return float(np.divide(np.float64(numerator), denominator))
+    return numerator / denominator
+
+
+def sqrt(x: np.ndarray | float) -> np.ndarray | float:
+    """The square root, correctly rounded: math.sqrt for a Python float, np.sqrt otherwise."""
+    return math.sqrt(x) if type(x) is float else np.sqrt(x)
+
+
+def clamp_at_zero(x: np.ndarray | float) -> np.ndarray | float:
+    """np.maximum(x, 0.0), with its very results on a Python float: +0.0 for -0.0, nan kept."""
+    if type(x) is float:
+        return x if x > 0.0 or x != x else 0.0
+    return np.maximum(x, 0.0)
+
+
+def and_not(a: np.ndarray | bool, b: np.ndarray | bool) -> np.ndarray | bool:
+    """a and not b, elementwise (Python bools stay bools: ~True is -2, not False)."""
+    if type(b) is bool:
+        return bool(a) and not b
+    return a & ~b
+
+
+def as_float(flag: np.ndarray | bool) -> np.ndarray | float:
+    """1.0 where ``flag``, 0.0 elsewhere."""
+    if type(flag) is bool:
+        return float(flag)
+    return flag.astype(float)

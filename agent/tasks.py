@@ -73,8 +73,9 @@ class Scene:
     """What R robots perceive, the common input of every task.
 
     The robot axis may also be absent (p of shape (2,), heard of shape (M,)): one robot's own view,
-    which the robot process evaluates. Every per-robot quantity then has shape () instead of (R,), and
-    numpy works on scalars, several times cheaper than on arrays of one element, with the same bits.
+    which the robot process evaluates. Every per-robot quantity is then a scalar instead of an array of
+    shape (R,), mostly a Python float or bool (see ``linalg``), several times cheaper than an array of
+    one element, with the same bits.
 
     Attributes:
         p: (R, 2) own positions, metres (or (2,)).
@@ -121,14 +122,17 @@ class Scene:
 
     @cached_property
     def to_goal(self) -> Vec2:
-        """p_g - p_i, metres."""
+        """p_g - p_i, metres (Python floats without a robot axis: see ``linalg``)."""
+        if not self.robots:
+            (gx, gy), (px, py) = self.goal.tolist(), self.p.tolist()
+            return Vec2(gx - px, gy - py)
         return Vec2(self.goal[0] - self.p[..., 0], self.goal[1] - self.p[..., 1])
 
     @cached_property
     def sigma_g(self) -> np.ndarray:
         """Distance to the goal sigma_g = ||p_g - p_i|| (eq. 9), metres."""
         v = self.to_goal
-        return np.sqrt(v.x * v.x + v.y * v.y)
+        return linalg.sqrt(v.x * v.x + v.y * v.y)
 
 
 def pseudo_inverse(params: ControllerParams, gram: Sym2) -> Sym2:

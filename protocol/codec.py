@@ -165,9 +165,11 @@ class Array(FieldKind):
         self._what = {"f": "numbers", "i": "integers"}.get(kind, "booleans")
         self._leaf_type = {"f": float, "i": int}.get(kind, bool)
         self._allowed = {"f": "fiu", "i": "iu"}.get(kind, "b")
+        self._kind = kind
+        self._flat_length = shape[0] if len(shape) == 1 else -1  # -1: not flat; None: any length
 
     def coerce(self, name: str, value: Any) -> np.ndarray:
-        if type(value) is list and len(self.shape) == 1 and self._plain_leaves(value):
+        if type(value) is list and self._flat_length != -1 and self._plain_leaves(value):
             # The common case, a flat list of the right Python type: its values are checked in Python,
             # cheaper than numpy for the few numbers of a pose or a command.
             self._check_leaf_values(name, value)
@@ -183,9 +185,9 @@ class Array(FieldKind):
         return array
 
     def _check_leaf_values(self, name: str, value: list) -> None:
-        if self.dtype.kind == "f" and not all(map(math.isfinite, value)):
+        if self._kind == "f" and not all(map(math.isfinite, value)):
             raise ProtocolError(f"field {name!r}: contains a non-finite number")
-        if self.dtype.kind == "i" and not all(0 <= item < _INT_LIMIT for item in value):
+        if self._kind == "i" and not all(0 <= item < _INT_LIMIT for item in value):
             raise ProtocolError(f"field {name!r}: integers must be in [0, 2**63)")
 
     def _check_values(self, name: str, array: np.ndarray) -> None:
@@ -200,10 +202,13 @@ class Array(FieldKind):
     def _plain_leaves(self, value: list) -> bool:
         """Whether a flat list has the declared length (if fixed) and only leaves of the array's own
         Python type (float, int or bool; no subclass): then nothing needs checking one by one."""
+        if self._flat_length is not None and len(value) != self._flat_length:
+            return False
         leaf = self._leaf_type
-        return (self.shape[0] is None or len(value) == self.shape[0]) and all(
-            type(item) is leaf for item in value
-        )
+        for item in value:  # noqa: SIM110 (a plain loop: 2.5x cheaper than all() over a generator)
+            if type(item) is not leaf:
+                return False
+        return True
 
     def _from_ndarray(self, name: str, value: np.ndarray) -> np.ndarray:
         if value.dtype.kind not in self._allowed:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -63,6 +63,18 @@ _SCENARIO_TYPE = "scenario"
 def _kinds(cls: type[Message]) -> tuple[tuple[str, FieldKind], ...]:
     """Each field's name and kind, in declaration order."""
     return tuple((spec.name, spec.metadata["kind"]) for spec in dataclasses.fields(cls))
+
+
+@functools.cache
+def _names(cls: type[Message]) -> tuple[str, ...]:
+    """Each field's name, in declaration order."""
+    return tuple(name for name, _ in _kinds(cls))
+
+
+@functools.cache
+def _wire_keys(cls: type[Message]) -> frozenset[str]:
+    """The keys of a well-formed message of ``cls`` on the wire: the envelope and every field."""
+    return frozenset((*_ENVELOPE, *_names(cls)))
 
 
 def _wire(kind: FieldKind, doc: str) -> Any:
@@ -388,8 +400,8 @@ def decode(
     """
     data = unpack_map(payload)
     cls = _message_class(data, expected)
-    names = [name for name, _ in _kinds(cls)]
-    _check_field_names(cls.TYPE, data, names)
+    if data.keys() != _wire_keys(cls):  # else every field is there and nothing more
+        _check_field_names(cls.TYPE, data, _names(cls))
     msg = cls._from_fields(data)
     if n_robots is not None:
         _check_robots(msg, n_robots)
@@ -418,6 +430,8 @@ def _message_class(data: Mapping[str, Any], expected: type | tuple[type, ...] | 
     cls = MESSAGE_TYPES.get(tag)
     if cls is None:
         raise ProtocolError(f"unknown message type {tag!r}", "type")
+    if cls is expected:
+        return cls
     wanted = expected if isinstance(expected, tuple) else (expected,)
     if expected is not None and cls not in wanted:
         names = " or ".join(w.TYPE for w in wanted)
@@ -425,7 +439,7 @@ def _message_class(data: Mapping[str, Any], expected: type | tuple[type, ...] | 
     return cls
 
 
-def _check_field_names(tag: str, data: Mapping[str, Any], names: list[str]) -> None:
+def _check_field_names(tag: str, data: Mapping[str, Any], names: Sequence[str]) -> None:
     missing = [name for name in names if name not in data]
     if missing:
         raise ProtocolError(f"{tag}: missing field(s) {', '.join(missing)}", "fields")

@@ -213,3 +213,85 @@ def test_unknown_mode_is_rejected() -> None:
     for function in (linalg.pseudo_inverse, linalg.projector):
         with pytest.raises(ValueError, match="pseudo-inverse mode"):
             function(gram(np.zeros((1, 1, 2))), "qr", TOLERANCE, DAMPING)
+
+
+# --- One robot's scalars: Python arithmetic, numpy's bits --------------------------------------------
+
+EDGE_VALUES = (0.0, -0.0, 1.0, -1.0, 1e-300, -1e-300, 5e-324, 1e300, 0.1, 3.0, -7.25)
+
+
+def scalar_grams(seed: int) -> list[Sym2]:
+    """Gram matrices of every rank, of one robot each (Python floats): from random Jacobians, from edge
+    values (signed zeros, subnormals, huge entries) and from near rank-1 pairs close to the cut-off."""
+    rng = np.random.default_rng(seed)
+    grams = []
+    for rank in (0, 1, 2):
+        J = random_jacobians(rng, 20, 3, rank)
+        g = gram(J)
+        grams += [Sym2(float(g.xx[b]), float(g.xy[b]), float(g.yy[b])) for b in range(20)]
+    grams += [Sym2(a, b, c) for a in EDGE_VALUES[:6] for b in EDGE_VALUES[:6] for c in (0.0, 1.0)]
+    for angle in (1e-9, 1e-7, 1e-6, 1e-5, 1e-3):
+        rows = np.array([[1.0, 0.0], [np.cos(angle), np.sin(angle)]])
+        g = linalg.gram_of_rows(rows[:, 0], rows[:, 1])
+        grams.append(Sym2(g.xx, g.xy, g.yy))
+    return grams
+
+
+def as_stack(value, shape: tuple[int, ...]):
+    """A scalar as an array of ``shape`` (the numpy path), recursively through Sym2/Vec2 tuples."""
+    if isinstance(value, tuple):
+        return type(value)(*(as_stack(item, shape) for item in value))
+    return np.full(shape, value)
+
+
+def same_bits(scalar, stacked) -> bool:
+    if isinstance(scalar, tuple):
+        return all(same_bits(a, b) for a, b in zip(scalar, stacked, strict=True))
+    assert type(scalar) in (float, bool), f"the scalar path returned a {type(scalar).__name__}"
+    return np.asarray(scalar, dtype=float).tobytes() == np.asarray(stacked, dtype=float).reshape(()).tobytes()
+
+
+# The edge values over- and underflow on purpose (inf and nan, with numpy's warnings, on both paths).
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("shape", [(), (1,)])
+@pytest.mark.parametrize("mode", MODES)
+def test_closed_forms_on_python_floats_have_numpys_bits(mode: str, shape: tuple[int, ...]) -> None:
+    v = Vec2(0.3, -2.0)
+    for g in scalar_grams(5):
+        for function in (linalg.pseudo_inverse, linalg.projector):
+            scalar = function(g, mode, TOLERANCE, DAMPING)
+            stacked = function(as_stack(g, shape), mode, TOLERANCE, DAMPING)
+            assert same_bits(scalar, stacked), (function.__name__, g)
+        scalar_kept = linalg.null_apply(linalg.projector(g, mode, TOLERANCE, DAMPING), v)
+        stacked_kept = linalg.null_apply(linalg.projector(as_stack(g, shape), mode, TOLERANCE, DAMPING), v)
+        assert same_bits(scalar_kept, stacked_kept), g
+        assert same_bits(linalg.eigenvalues(g), linalg.eigenvalues(as_stack(g, shape))), g
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_primitives_on_python_scalars_have_numpys_bits() -> None:
+    for x in (*EDGE_VALUES, float("nan"), float("inf"), -float("inf")):
+        assert same_bits(linalg.clamp_at_zero(x), np.maximum(np.float64(x), 0.0))
+        if not x < 0.0:
+            assert same_bits(linalg.sqrt(x), np.sqrt(np.float64(x)))
+        for d in EDGE_VALUES:
+            for valid in (True, False):
+                if valid and d == 0.0:
+                    continue
+                expected = linalg.safe_divide(np.float64(x), np.array(d), np.array(valid))
+                assert same_bits(linalg.safe_divide(x, d, valid), expected), (x, d, valid)
+    for a in (False, True):
+        for b in (False, True):
+            assert linalg.and_not(a, b) is bool(np.array(a) & ~np.array(b))
+            assert same_bits(linalg.as_float(b), np.array(b).astype(float))
+
+
+@pytest.mark.parametrize("width", [1, 2, 20, 300])
+def test_one_robots_sum_is_a_python_float_with_the_batch_bits(width: int) -> None:
+    rng = np.random.default_rng(width)
+    values = rng.normal(size=(4, width)) * 10.0 ** rng.integers(-8, 8, size=(4, width))
+    values[0] = -0.0  # a sum of negative zeros is +0.0 on every path
+    batch = linalg.ordered_sum(values)
+    for row, expected in zip(values, batch, strict=True):
+        alone = linalg.ordered_sum(row)
+        assert type(alone) is float and np.float64(alone).tobytes() == expected.tobytes()
