@@ -1,11 +1,13 @@
 """The ``Transport`` over a Zenoh session.
 
 One session per transport. Publishers are declared once per (key, stream) with the stream's QoS from
-``config.QOS`` and cached. Zenoh callbacks only convert the sample and push it into an ``Inbox``; query
+``config.QOS`` and cached. Zenoh callbacks only convert the sample and push it into an ``Inbox``; they run
+on a Python thread of their own per subscriber (Zenoh's default), which measured cheaper than running
+them on Zenoh's receiving threads (``indirect=False``) or pumping a FIFO channel a burst at a time: a
+callback on a Zenoh thread must create a Python thread state and take the GIL for every sample. Query
 replies are collected by a callback whose drop (the query's end) resolves a future on the loop, so
-nothing here blocks the event loop or needs a thread of its own. A callback subscriber keeps a
-non-daemon thread alive: close the transport on every path out (``with``/``finally``), never from a
-callback.
+nothing here blocks the event loop. A callback subscriber keeps a non-daemon thread alive: close the
+transport on every path out (``with``/``finally``), never from a callback.
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ class ZenohTransport(Transport):
             if sample.kind == zenoh.SampleKind.PUT:
                 callback(Sample(str(sample.key_expr), sample.payload.to_bytes()))
 
-        subscriber = self._session.declare_subscriber(validate_keyexpr(keyexpr), _direct(on_sample))
+        subscriber = self._session.declare_subscriber(validate_keyexpr(keyexpr), on_sample)
         return self._own(Handle(subscriber.undeclare))
 
     def liveliness_callback(self, keyexpr: str, callback: Callable[[LivelinessEvent], None]) -> Handle:
@@ -165,13 +167,6 @@ class ZenohTransport(Transport):
             except zenoh.ZError:
                 _LOG.warning("failed to undeclare a publisher during close", exc_info=True)
         self._session.close()
-
-
-def _direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
-    """``callback`` run on the Zenoh thread that received the sample, not handed to a Python thread of its
-    own first (Zenoh's default): one thread wake-up less per sample. For callbacks that only convert the
-    sample and queue it, never block and never call back into Zenoh."""
-    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 async def _collect(
