@@ -18,14 +18,20 @@ import struct
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from nsb_swarm.deploy.launch import Swarm, new_run_id
-from nsb_swarm.protocol.config import DEFAULT_LEASE_S
+from nsb_swarm.deploy.launch import (
+    DEFAULT_TIMING,
+    PEER_MESH_MAX,
+    Swarm,
+    Timing,
+    new_run_id,
+    timing_for,
+    topology_for,
+)
 
 DEFAULT_SIZES = (21, 41, 100)
 HELP = "lockstep ticks per second of the distributed swarm against a raw Zenoh baseline"
@@ -55,25 +61,6 @@ def describe_machine() -> dict[str, Any]:
     except PackageNotFoundError:
         zenoh = "unknown"
     return {**machine(), "zenoh": zenoh}
-
-
-@dataclass(frozen=True)
-class Timing:
-    """The swarm's timing flags for a run: ``--lease`` (baseline too), ``--retransmit``, and the world's
-    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
-
-    lease_s: float
-    retransmit_s: float
-    deadline_s: float
-
-
-DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)
-"""The commands' own defaults."""
-
-BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
-"""Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
-drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
-cap re-sends to every robot on every tick."""
 
 
 # --- the raw baseline ---------------------------------------------------------------------------------
@@ -456,23 +443,6 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     if "compact_ratio" in row:
         print(_compact_row(n, row), flush=True)
     return row
-
-
-PEER_MESH_MAX = 50
-"""The largest swarm ``--topology auto`` runs as a peer mesh: a mesh of N processes needs N (N - 1) / 2
-sessions, and at N = 100 the baseline's mesh did not form on the 2-core machine within minutes."""
-
-
-def topology_for(n: int, choice: str) -> str:
-    """The topology of the runs at N = ``n`` for the ``--topology`` ``choice``."""
-    if choice != "auto":
-        return choice
-    return "peer" if n <= PEER_MESH_MAX else "router"
-
-
-def timing_for(n: int) -> Timing:
-    """The timing of the runs at N = ``n``."""
-    return DEFAULT_TIMING if n <= PEER_MESH_MAX else BIG_SWARM_TIMING
 
 
 RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}

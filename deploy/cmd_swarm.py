@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from nsb_swarm.deploy.launch import BIG_SWARM_TIMING, DEFAULT_TIMING, PEER_MESH_MAX
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
 
 CLOCKS = ("lockstep", "realtime")
@@ -122,10 +123,10 @@ def add_parsers(subparsers: Any) -> None:
     launch.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     launch.add_argument(
         "--topology",
-        choices=("peer", "router"),
-        default="peer",
+        choices=("auto", "peer", "router"),
+        default="auto",
         help="peer: robots connect to the world and mesh by gossip; router: everyone is a "
-        "client of one router process (default: peer)",
+        f"client of one router process (default auto: peer up to {PEER_MESH_MAX} robots, router above)",
     )
     launch.add_argument(
         "--mode",
@@ -137,20 +138,21 @@ def add_parsers(subparsers: Any) -> None:
         launch,
         "the world sends the state again to robots whose command has not come, and the robots "
         "re-publish their pose and ask for the missing ones",
+        by_size=True,
     )
     launch.add_argument(
         "--lease",
         type=float,
-        default=1.5,
         metavar="S",
-        help="Zenoh transport lease of every process: a hung process is noticed after it, s",
+        help="Zenoh transport lease of every process: a hung process is noticed after it, s "
+        f"({_by_size('lease_s')})",
     )
     launch.add_argument(
         "--pose-deadline",
         type=float,
-        default=2.0,
         metavar="S",
-        help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s (default 2)",
+        help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s "
+        f"({_by_size('deadline_s')})",
     )
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
     launch.add_argument("--quiet", action="store_true", help="no progress line")
@@ -179,18 +181,24 @@ def _add_faults(parser: argparse.ArgumentParser, which: str) -> None:
     )
 
 
-def _add_retransmit(parser: argparse.ArgumentParser, what: str) -> None:
+def _by_size(name: str) -> str:
+    """The help text of a timing flag that ``launch`` sets by swarm size (``Timing`` field ``name``)."""
+    small, big = getattr(DEFAULT_TIMING, name), getattr(BIG_SWARM_TIMING, name)
+    return f"default {small:g} up to {PEER_MESH_MAX} robots, {big:g} above"
+
+
+def _add_retransmit(parser: argparse.ArgumentParser, what: str, by_size: bool = False) -> None:
     parser.add_argument(
         "--retransmit",
         type=float,
-        default=0.1,
+        default=None if by_size else DEFAULT_TIMING.retransmit_s,
         metavar="S",
         help=f"lockstep: while waiting, {what} after a retry delay of twice the usual tick, at least "
-        "this long and backing off, s (default 0.1)",
+        f"this long and backing off, s ({_by_size('retransmit_s') if by_size else 'default 0.1'})",
     )
 
 
-def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str) -> None:
+def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str, by_size: bool = False) -> None:
     parser.add_argument(
         "--join-timeout",
         type=float,
@@ -201,9 +209,10 @@ def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str) -> None:
     parser.add_argument(
         "--deadline",
         type=float,
-        default=2.0,
+        default=None if by_size else DEFAULT_TIMING.deadline_s,
         metavar="S",
-        help="lockstep: longest wait for the commands of one tick, s (default 2)",
+        help="lockstep: longest wait for the commands of one tick, s "
+        f"({_by_size('deadline_s') if by_size else 'default 2'})",
     )
     parser.add_argument(
         "--realtime-factor",
@@ -212,7 +221,7 @@ def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str) -> None:
         metavar="F",
         help="realtime: simulated seconds per wall-clock second (default 1)",
     )
-    _add_retransmit(parser, retransmit)
+    _add_retransmit(parser, retransmit, by_size)
 
 
 def _keys(args: argparse.Namespace):
@@ -343,6 +352,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
     except ScenarioError as error:
         print(f"nsb-swarm launch: {error}", file=sys.stderr)
         return 2
+    _fill_by_size(args, scenario.n_robots)
     world_args = [
         "--out",
         args.out,
@@ -384,6 +394,22 @@ def run_launch_command(args: argparse.Namespace) -> int:
     if code == 0 and not args.quiet:
         print(f"launcher: run written to {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)
     return code
+
+
+def _fill_by_size(args: argparse.Namespace, n: int) -> None:
+    """Resolve ``--topology auto`` and every timing flag left unset for a swarm of ``n`` robots."""
+    from nsb_swarm.deploy.launch import timing_for, topology_for
+
+    args.topology = topology_for(n, args.topology)
+    timing = timing_for(n)
+    for flag, value in (
+        ("lease", timing.lease_s),
+        ("retransmit", timing.retransmit_s),
+        ("deadline", timing.deadline_s),
+        ("pose_deadline", timing.deadline_s),
+    ):
+        if getattr(args, flag) is None:
+            setattr(args, flag, value)
 
 
 def _supervise(swarm, world) -> int:

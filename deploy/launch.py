@@ -22,8 +22,45 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from nsb_swarm.protocol.config import DEFAULT_LEASE_S
+
 TOPOLOGIES = ("peer", "router")
 _FORK = multiprocessing.get_context("fork")
+
+PEER_MESH_MAX = 50
+"""The largest swarm the automatic topology runs as a peer mesh: a mesh of N processes needs N (N - 1) / 2
+sessions, and at N = 100 a raw Zenoh mesh did not form on the 2-core machine within minutes."""
+
+
+@dataclass(frozen=True)
+class Timing:
+    """A swarm's timing flags: ``--lease`` of every process, ``--retransmit``, and the world's
+    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
+
+    lease_s: float
+    retransmit_s: float
+    deadline_s: float
+
+
+DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)
+"""Up to ``PEER_MESH_MAX`` robots: the world and agent commands' own defaults."""
+
+BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
+"""Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
+drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
+cap re-sends to every robot on every tick."""
+
+
+def topology_for(n: int, choice: str = "auto") -> str:
+    """The topology of a swarm of ``n`` robots for a ``--topology`` ``choice`` (auto, peer or router)."""
+    if choice != "auto":
+        return choice
+    return "peer" if n <= PEER_MESH_MAX else "router"
+
+
+def timing_for(n: int) -> Timing:
+    """The timing of a swarm of ``n`` robots."""
+    return DEFAULT_TIMING if n <= PEER_MESH_MAX else BIG_SWARM_TIMING
 
 
 def free_port(host: str = "127.0.0.1") -> int:
