@@ -313,6 +313,17 @@ def applied(report: dict, seed: int = 0) -> list[dict]:
     return report["seeds"][seed]["faults"]["runner"]
 
 
+def on_first_sight(record: dict, out: Path, seed: int = 0) -> bool:
+    """Whether the runner took ``record``'s action at the first tick it saw at or after the scheduled one.
+
+    The runner reads the world's tick file every few milliseconds; how many ticks go by between two of its
+    readings depends on how much of the machine it gets and how fast the swarm ticks, not on the runner,
+    so the count of ticks late is not a property to assert."""
+    clock = json.loads((out / f"seed-{seed}" / "faulty" / "runner.json").read_text())["clock"]
+    seen = next(tick for tick, _, _ in clock if tick >= record["scheduled_tick"])
+    return record["tick"] == seen
+
+
 @pytest.mark.network
 @pytest.mark.timeout(180)
 def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survivors_converge(tmp_path):
@@ -323,7 +334,7 @@ def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survi
     assert report["status"] == "completed"
     (crash,) = applied(report)
     assert crash["fault"] == "crash" and crash["signal"] == "SIGKILL" and len(crash["robot_ids"]) == 3
-    assert crash["scheduled_tick"] == 30 and 0 <= crash["tick"] - 30 <= 2
+    assert crash["scheduled_tick"] == 30 and on_first_sight(crash, tmp_path / "out"), crash
     (detected,) = report["seeds"][0]["detection"]
     assert [r["robot"] for r in detected["robots"]] == crash["robot_ids"]
     for robot in detected["robots"]:
@@ -395,7 +406,7 @@ def test_restart_pause_and_world_crash_are_applied_and_the_swarm_takes_them(tmp_
         ("world_crash", "crash_world"),
     }
     for record in records.values():
-        assert "error" not in record and 0 <= record["tick"] - record["scheduled_tick"] <= 2, record
+        assert "error" not in record and on_first_sight(record, tmp_path / "out"), record
     world = records[("world_crash", "crash_world")]
     assert (
         world["restarted_wall"] - world["killed_wall"] >= 1.0
@@ -443,7 +454,8 @@ def test_a_kernel_drop_runs_in_a_namespace_and_drops_or_the_experiment_says_why_
     assert done.returncode == 0, done.stderr
     drop, heal = applied(report)
     assert (drop["verb"], heal["verb"]) == ("drop", "heal") and drop["p"] == 0.05 and drop["ports"]
-    assert 0 <= drop["tick"] - 10 <= 2 and 0 <= heal["tick"] - 30 <= 2
+    assert (drop["scheduled_tick"], heal["scheduled_tick"]) == (10, 30)
+    assert on_first_sight(drop, tmp_path / "out") and on_first_sight(heal, tmp_path / "out"), (drop, heal)
     assert heal["packets_matched"] > 0 and heal["packets_dropped"] > 0
     runner = json.loads((tmp_path / "out" / "seed-0" / "faulty" / "runner.json").read_text())
     assert runner["namespace"].startswith("nsb-") and runner["namespace"] not in namespaces()
