@@ -420,15 +420,18 @@ def run(args) -> int:
 
 
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
-    """The baseline, the all-to-all swarm and (unless --no-compact) the compact-support swarm at N = n."""
+    """The baseline, the all-to-all swarm, (unless --no-compact) the compact-support swarm and the
+    baseline again at N = n; the ratios are taken against the mean of the two baselines."""
     topology, timing = topology_for(n, args.topology), timing_for(n)
     row: dict[str, Any] = {"ticks": ticks, "topology": topology, "timing": dataclasses.asdict(timing)}
-    runs = {
-        "raw": lambda: bench_raw(n, ticks, args.warmup, topology, timing),
-        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing),
-    }
+
+    def raw() -> dict[str, Any]:
+        return bench_raw(n, ticks, args.warmup, topology, timing)
+
+    runs = {"raw": raw, "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing)}
     if args.compact:
         runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU, timing)
+    runs["raw_after"] = raw
     for name, measure in runs.items():
         try:
             row[name] = measure()
@@ -436,9 +439,12 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
             # a run that cannot be measured here is reported as such, and the others still are
             row[name] = {"error": f"{type(error).__name__}: {error}"}
             print(f"N={n:4d}  {name} not measured: {row[name]['error']}", flush=True)
+    baselines = _baselines(row)
+    if baselines:
+        row["raw_ticks_per_s"] = float(np.mean(baselines))
     for name in ("swarm", "compact"):
-        if "ticks_per_s" in row.get(name, {}) and "ticks_per_s" in row["raw"]:
-            row[RATIO_KEYS[name]] = row[name]["ticks_per_s"] / row["raw"]["ticks_per_s"]
+        if "ticks_per_s" in row.get(name, {}) and baselines:
+            row[RATIO_KEYS[name]] = row[name]["ticks_per_s"] / row["raw_ticks_per_s"]
     print(_row(n, row), flush=True)
     if "compact_ratio" in row:
         print(_compact_row(n, row), flush=True)
@@ -446,19 +452,29 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
 
 
 RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}
-"""Where a row keeps each swarm's rate over the baseline's."""
+"""Where a row keeps each swarm's rate over the baseline's (``raw_ticks_per_s``)."""
+
+BASELINE_RUNS = ("raw", "raw_after")
+"""The baseline runs of a size, before and after the swarms': this machine's load moves the baseline
+more than the swarm (by a fifth between two runs an hour apart), so the ratio uses their mean and the
+row keeps both."""
+
+
+def _baselines(row: dict) -> list[float]:
+    """The rates of the baseline runs of ``row`` that could be measured, ticks/s."""
+    return [row[name]["ticks_per_s"] for name in BASELINE_RUNS if "ticks_per_s" in row.get(name, {})]
+
 
 MEASUREMENT_ERRORS = (TimeoutError, RuntimeError, OSError, queue.Empty)
 """What a run that could not be measured raises (a mesh that did not form, a run past its time)."""
 
 
 def _row(n: int, row: dict) -> str:
-    s, r = row["swarm"], row["raw"]
+    s, baselines = row["swarm"], _baselines(row)
+    rates = " / ".join(f"{rate:.1f}" for rate in baselines)
+    raw = f"raw {rates} ticks/s" if baselines else "raw not measured"
     if "error" in s:
-        return f"N={n:4d}  swarm not measured" + (
-            f"  raw {r['ticks_per_s']:7.1f} ticks/s" if "error" not in r else ""
-        )
-    raw = "raw not measured" if "error" in r else f"raw {r['ticks_per_s']:7.1f} ticks/s"
+        return f"N={n:4d}  swarm not measured  {raw}"
     ratio = f"ratio {row['ratio']:.2f}" if "ratio" in row else "ratio n/a"
     return (
         f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  {raw}  "

@@ -40,12 +40,14 @@ def test_bench_swarm_writes_its_figures(tmp_path):
     out = tmp_path / "swarm.json"
     _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--out", str(out))
     row = json.loads(out.read_text())["sizes"]["3"]
-    for run in ("raw", "swarm", "compact"):
+    for run in ("raw", "swarm", "compact", "raw_after"):
         assert row[run]["ticks_per_s"] > 0
         assert row[run]["agents"]["rss_mb_mean"] > 0
     assert row["swarm"]["deadline_misses"] == 0
     assert row["swarm"]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
-    assert row["ratio"] > 0 and row["topology"] == "peer"
+    baseline = (row["raw"]["ticks_per_s"] + row["raw_after"]["ticks_per_s"]) / 2  # before and after
+    assert row["raw_ticks_per_s"] == pytest.approx(baseline)
+    assert row["ratio"] == pytest.approx(row["swarm"]["ticks_per_s"] / baseline) and row["topology"] == "peer"
 
 
 @pytest.mark.network
