@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from nsb_swarm.deploy.launch import (
+    AUTO_TOPOLOGY,
     DEFAULT_TIMING,
-    PEER_MESH_MAX,
+    TOPOLOGY_CHOICES,
     Swarm,
     Timing,
     new_run_id,
@@ -515,10 +516,9 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--topology",
-        choices=("auto", "peer", "router"),
+        choices=TOPOLOGY_CHOICES,
         default="auto",
-        help=f"topology of every run of a size, baseline included (default auto: peer up to "
-        f"{PEER_MESH_MAX} robots, router above)",
+        help=f"topology of every run of a size, baseline included (default {AUTO_TOPOLOGY})",
     )
     parser.add_argument(
         "--no-compact",

@@ -9,7 +9,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from nsb_swarm.deploy.launch import BIG_SWARM_TIMING, DEFAULT_TIMING, PEER_MESH_MAX
+from nsb_swarm.deploy.launch import (
+    AUTO_TOPOLOGY,
+    BIG_SWARM_TIMING,
+    DEFAULT_TIMING,
+    PEER_MESH_MAX,
+    TOPOLOGY_CHOICES,
+)
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
 
 CLOCKS = ("lockstep", "realtime")
@@ -123,10 +129,10 @@ def add_parsers(subparsers: Any) -> None:
     launch.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     launch.add_argument(
         "--topology",
-        choices=("auto", "peer", "router"),
+        choices=TOPOLOGY_CHOICES,
         default="auto",
         help="peer: robots connect to the world and mesh by gossip; router: everyone is a "
-        f"client of one router process (default auto: peer up to {PEER_MESH_MAX} robots, router above)",
+        f"client of one router process (default {AUTO_TOPOLOGY})",
     )
     launch.add_argument(
         "--mode",

@@ -25,6 +25,8 @@ from pathlib import Path
 from nsb_swarm.protocol.config import DEFAULT_LEASE_S
 
 TOPOLOGIES = ("peer", "router")
+TOPOLOGY_CHOICES = ("auto", *TOPOLOGIES)
+"""What ``--topology`` accepts; ``auto`` picks by swarm size (``topology_for``)."""
 _FORK = multiprocessing.get_context("fork")
 
 PEER_MESH_MAX = 50
@@ -49,6 +51,10 @@ BIG_SWARM_TIMING = Timing(lease_s=5.0, retransmit_s=0.5, deadline_s=10.0)
 """Above ``PEER_MESH_MAX`` robots: ticks take about a second on 2 cores, so the defaults' 1.5 s lease
 drops live robots (seen at N = 100: sessions expired while the processes starved) and their 1 s retry
 cap re-sends to every robot on every tick."""
+
+
+AUTO_TOPOLOGY = f"auto: peer up to {PEER_MESH_MAX} robots, router above"
+"""``--topology auto`` in words, for the flags' help."""
 
 
 def topology_for(n: int, choice: str = "auto") -> str:

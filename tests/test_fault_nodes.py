@@ -315,24 +315,34 @@ async def test_truncated_payloads_are_counted_invalid_one_for_one():
     )
 
 
-async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody():
-    sc = scenario(horizon=2.0)
+async def play_with_forgeries(sc, forgeries: list[tuple[str, object, str]]):
+    """Play ``sc`` while a foreign transport sends ``forgeries`` (key, message, stream) when tick 10
+    starts, before the tick's own states, so they come ahead of the genuine messages; the run must be
+    the reference's all the same."""
     harness = Harness(sc)
     forger = MemoryTransport(harness.bus)
+
+    def forge(tick: int, t: float) -> None:
+        if tick == 10:
+            for key, message, stream in forgeries:
+                forger.put(key, encode(message), stream)
+
+    try:
+        result = await harness.play(harness.world(tick_listeners=[forge]))
+    finally:
+        forger.close()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    return result
+
+
+async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody():
+    sc = scenario(horizon=2.0)
     # A flipped byte in the tick that still decodes: from the far future, on the clock of tick 10.
     pose = Pose(robot_id=1, tick=9999, t=1.0, position=[0.0, 0.0], stamp=0.0)
     state = SensedState(
         9999, 1.0, 2, np.zeros(2), np.zeros((0, 2)), np.zeros(0), sc.goal, np.array([0, 1, 3])
     )
-
-    def forge(tick: int, t: float) -> None:
-        if tick == 10:
-            forger.put(KEYS.pose(1), encode(pose), "pose")
-            forger.put(KEYS.state(2), encode(state), "state")
-
-    result = await harness.play(harness.world(tick_listeners=[forge]))
-    forger.close()
-    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    result = await play_with_forgeries(sc, [(KEYS.pose(1), pose, "pose"), (KEYS.state(2), state, "state")])
     counters = result.robot_counters
     assert counters[0]["pose.invalid"] == counters[3]["pose.invalid"] == 1
     assert counters[2]["state.invalid"] == 1
@@ -343,21 +353,13 @@ async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_
 async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody():
     """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
     sc = scenario(horizon=2.0)
-    harness = Harness(sc)
-    forger = MemoryTransport(harness.bus)
     pose = Pose(robot_id=1, tick=10, t=1.0, position=[1e12, 0.0], stamp=0.0)
     command = Command(
         0, 10, [1e300, 0.0], [True, True, True], 0.0, 1.0, False, False, 20, 0.0, False, None, 0.0
     )
-
-    def forge(tick: int, t: float) -> None:
-        if tick == 10:  # before the tick's state: both come first, ahead of the genuine ones
-            forger.put(KEYS.pose(1), encode(pose), "pose")
-            forger.put(KEYS.command(0), encode(command), "command")
-
-    result = await harness.play(harness.world(tick_listeners=[forge]))
-    forger.close()
-    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    result = await play_with_forgeries(
+        sc, [(KEYS.pose(1), pose, "pose"), (KEYS.command(0), command, "command")]
+    )
     assert all(counters["pose.invalid"] == 1 for i, counters in result.robot_counters.items() if i != 1)
     assert result.stats["command"]["invalid"] == 1
     assert plausible(np.array([-9.9e8, 9.9e8])) and not plausible(np.array([0.0, -POSITION_BOUND_M]))
