@@ -16,6 +16,7 @@ from nsb_swarm.deploy.launch import (
     PEER_MESH_MAX,
     TOPOLOGY_CHOICES,
 )
+from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
 
 CLOCKS = ("lockstep", "realtime")
@@ -39,7 +40,19 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "realtime: fixed-rate world, robots compute on the latest data (default: lockstep)",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log every membership change")
+    add_event_loop_argument(parser)
     add_zenoh_arguments(parser)
+
+
+def add_event_loop_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--event-loop`` (read it back as ``args.event_loop``)."""
+    parser.add_argument(
+        "--event-loop",
+        choices=EVENT_LOOPS,
+        default=DEFAULT_EVENT_LOOP,
+        help="the process's event loop: uvloop (faster) or the standard library's asyncio "
+        f"(default {DEFAULT_EVENT_LOOP})",
+    )
 
 
 def add_parsers(subparsers: Any) -> None:
@@ -115,6 +128,7 @@ def add_parsers(subparsers: Any) -> None:
     )
     from nsb_swarm.protocol.config import add_zenoh_arguments
 
+    add_event_loop_argument(router)
     add_zenoh_arguments(router)
     router.set_defaults(func=run_router_command, mode="router")
 
@@ -161,6 +175,7 @@ def add_parsers(subparsers: Any) -> None:
         f"({_by_size('deadline_s')})",
     )
     launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
+    add_event_loop_argument(launch)
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     add_live_argument(launch)
     _add_faults(launch, "given to the world and every robot (process faults are not applied by launch)")
@@ -283,7 +298,7 @@ def run_agent_command(args: argparse.Namespace) -> int:
     if schedule is not None:
         seed, events = schedule
         faults = RobotFaults(tuple(robot_events(events, args.id)), seed)
-    return run_agent(zenoh_config_from_args(args), _keys(args), options, faults)
+    return run_agent(zenoh_config_from_args(args), _keys(args), options, faults, args.event_loop)
 
 
 def run_world_command(args: argparse.Namespace) -> int:
@@ -327,6 +342,7 @@ def run_world_command(args: argparse.Namespace) -> int:
         faults=_world_faults(schedule),
         tick_file=Path(args.tick_file) if args.tick_file else None,
         resume=args.resume,
+        event_loop=args.event_loop,
     )
 
 
@@ -345,7 +361,7 @@ def run_router_command(args: argparse.Namespace) -> int:
     from nsb_swarm.deploy.processes import run_router
     from nsb_swarm.protocol.config import zenoh_config_from_args
 
-    return run_router(zenoh_config_from_args(args))
+    return run_router(zenoh_config_from_args(args), args.event_loop)
 
 
 def run_launch_command(args: argparse.Namespace) -> int:
@@ -383,7 +399,8 @@ def run_launch_command(args: argparse.Namespace) -> int:
     if args.live is not None:
         world_args += ["--live", str(args.live)]
     started = time.monotonic()
-    with Swarm(run_id=args.run, topology=args.topology, extra=["--lease", str(args.lease)]) as swarm:
+    extra = ["--lease", str(args.lease), "--event-loop", args.event_loop]
+    with Swarm(run_id=args.run, topology=args.topology, extra=extra) as swarm:
         if args.topology == "router":
             swarm.start_router()
         world = swarm.start_world(scenario_argv(args), world_args)

@@ -135,6 +135,10 @@ def preload() -> None:
     import nsb_swarm.deploy.cli  # noqa: F401
     import nsb_swarm.world.node  # noqa: F401
     import nsb_swarm.world.rundir  # noqa: F401
+    from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP
+
+    if DEFAULT_EVENT_LOOP == "uvloop":
+        import uvloop  # noqa: F401
 
 
 class Swarm:

@@ -20,8 +20,10 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
+from importlib.util import find_spec
 from pathlib import Path
+from typing import Any
 
 from nsb_swarm.protocol.keys import Keys
 
@@ -30,6 +32,27 @@ _LOG = logging.getLogger("nsb_swarm")
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_JOIN_TIMEOUT = 3
+
+EVENT_LOOPS = ("uvloop", "asyncio")
+"""The event loops a process can run on: uvloop (libuv, the default where it is installed: a loaded swarm
+ticks about 10 % faster on it) or the standard library's asyncio loop."""
+
+DEFAULT_EVENT_LOOP = "uvloop" if find_spec("uvloop") is not None else "asyncio"
+
+
+def run_event_loop(main: Callable[[], Coroutine[Any, Any, int]], event_loop: str = DEFAULT_EVENT_LOOP) -> int:
+    """Run ``main()`` to its end on a new event loop of kind ``event_loop`` (one of ``EVENT_LOOPS``).
+
+    Raises:
+        ValueError: an unknown event loop.
+    """
+    if event_loop == "uvloop":
+        import uvloop
+
+        return uvloop.run(main())
+    if event_loop == "asyncio":
+        return asyncio.run(main())
+    raise ValueError(f"event loop must be one of {EVENT_LOOPS}, got {event_loop!r}")
 
 
 def _on_signals(loop: asyncio.AbstractEventLoop, stop: Callable[[str], None]) -> None:
@@ -53,11 +76,12 @@ def _open_transport(config, qos_mode: str, robot_id: int | None = None, fault_se
     return FaultyTransport(transport, robot_id, np.random.default_rng(entropy))
 
 
-def run_agent(config, keys: Keys, options, faults=None) -> int:
+def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
     """Run one robot until the world stops it, a signal arrives or it fails; returns the exit code.
 
     Args:
         faults: the robot's ``agent.node.RobotFaults``, or None.
+        event_loop: one of ``EVENT_LOOPS``.
     """
     from nsb_swarm.agent.node import RobotFaults, RobotNode
 
@@ -76,7 +100,7 @@ def run_agent(config, keys: Keys, options, faults=None) -> int:
             _LOG.info("robot %d stopped: %s", options.robot_id, reason)
             return EXIT_OK
 
-    return asyncio.run(main())
+    return run_event_loop(main, event_loop)
 
 
 class TickFile:
@@ -166,6 +190,7 @@ def run_world(
     faults=None,
     tick_file: Path | None = None,
     resume: bool = False,
+    event_loop: str = DEFAULT_EVENT_LOOP,
 ) -> int:
     """Run the world until the horizon (or a signal), stop the swarm and write the run directory.
 
@@ -178,6 +203,7 @@ def run_world(
         resume: take up the run recorded in ``out_dir/run.mcap`` by a world that crashed (see
             ``resume_recording``): its ticks are copied into the new recording and the run goes on
             from the next tick.
+        event_loop: one of ``EVENT_LOOPS``.
 
     Raises:
         ValueError: ``resume`` without ``out_dir``.
@@ -213,7 +239,7 @@ def run_world(
             write_world_result(result, out_dir)
         return EXIT_OK
 
-    return asyncio.run(main())
+    return run_event_loop(main, event_loop)
 
 
 def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_port: int | None) -> list:
@@ -259,8 +285,9 @@ def write_world_result(result, out_dir: Path) -> dict:
     return metrics
 
 
-def run_router(config) -> int:
-    """A Zenoh session in router mode that serves until SIGTERM or SIGINT."""
+def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
+    """A Zenoh session in router mode that serves until SIGTERM or SIGINT, on ``event_loop``
+    (one of ``EVENT_LOOPS``)."""
     import zenoh
 
     async def main() -> int:
@@ -270,4 +297,4 @@ def run_router(config) -> int:
             await stop.wait()
         return EXIT_OK
 
-    return asyncio.run(main())
+    return run_event_loop(main, event_loop)

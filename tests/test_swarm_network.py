@@ -59,9 +59,11 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_lockstep_case_a_equals_reference_bit_for_bit_router(tmp_path):
-    """The same through one router process (every session a client), over the first 40 s of the run."""
+    """The same through one router process (every session a client), over the first 40 s of the run, on
+    the standard library's event loop (the peer test runs on the default, uvloop)."""
     settings = ["run.horizon=40.0"]
-    with launched(launch_argv(tmp_path, "a", settings, ["--topology", "router", *TOLERANT])) as proc:
+    extra = ["--topology", "router", "--event-loop", "asyncio", *TOLERANT]
+    with launched(launch_argv(tmp_path, "a", settings, extra)) as proc:
         code, err = finish(proc, 280)
     assert code == 0, err
     got = trajectory(tmp_path)["positions"]
