@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -17,6 +18,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from nsb_swarm.protocol.codec import (
+    _INT_LIMIT,
     Array,
     FieldKind,
     Flag,
@@ -392,6 +394,9 @@ def decode(
         robot_id: when given, the message's ``robot_id`` must equal it (pass the id of the key the
             message came on, ``Keys.robot_id(sample.key)``, so no robot can speak for another).
 
+    A pose (``expected`` Pose, with ``n_robots`` and ``robot_id``) as conforming senders write it takes a
+    short path (``_plain_pose``) to the same result.
+
     Returns:
         The message, with every field validated.
 
@@ -399,6 +404,20 @@ def decode(
         ProtocolError: the first problem found, with a reason naming it.
     """
     data = unpack_map(payload)
+    if expected is Pose and n_robots is not None and robot_id is not None:
+        pose = _plain_pose(data, n_robots, robot_id)
+        if pose is not None:
+            return pose
+    return _decode_map(data, expected, n_robots, robot_id)
+
+
+def _decode_map(
+    data: dict[str, Any],
+    expected: type[Message] | tuple[type[Message], ...] | None,
+    n_robots: int | None,
+    robot_id: int | None,
+) -> Message:
+    """``decode`` of the unpacked map ``data``: every check, in order, with the first failure's reason."""
     cls = _message_class(data, expected)
     if data.keys() != _wire_keys(cls):  # else every field is there and nothing more
         _check_field_names(cls.TYPE, data, _names(cls))
@@ -410,6 +429,43 @@ def decode(
             f"{msg.TYPE}: robot id {msg.robot_id} sent on the key of robot {robot_id}", "robot_id"
         )
     return msg
+
+
+def _plain_pose(data: dict[str, Any], n_robots: int, robot_id: int) -> Pose | None:
+    """The pose in ``data`` if it is one ``decode`` accepts in the form every conforming sender writes
+    (Python int ids and ticks, float times and coordinates), checked in one pass; None for anything else,
+    which then takes the full path and its precise error. Every robot decodes N - 1 poses a tick, so
+    this short path is a large share of its work; tests compare it with the full path on generated maps.
+    """
+    if data.keys() != _wire_keys(Pose):
+        return None
+    version, tag, rid, tick, t = data["v"], data["type"], data["robot_id"], data["tick"], data["t"]
+    position, stamp = data["position"], data["stamp"]
+    if not (
+        type(version) is int
+        and version == PROTOCOL_VERSION
+        and tag == Pose.TYPE
+        and type(rid) is int
+        and 0 <= rid < n_robots
+        and rid == robot_id
+        and type(tick) is int
+        and 0 <= tick < _INT_LIMIT
+        and type(t) is float
+        and math.isfinite(t)
+        and type(stamp) is float
+        and math.isfinite(stamp)
+        and type(position) is list
+        and len(position) == 2
+    ):
+        return None
+    x, y = position
+    if not (type(x) is float and type(y) is float and math.isfinite(x) and math.isfinite(y)):
+        return None
+    array = np.array(position)
+    array.setflags(write=False)
+    pose = object.__new__(Pose)
+    pose.__dict__.update(robot_id=rid, tick=tick, t=t, position=array, stamp=stamp)
+    return pose
 
 
 def _check_version(data: Mapping[str, Any]) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import re
 import struct
 from pathlib import Path
@@ -12,9 +13,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from nsb_swarm.protocol.codec import unpack_map
 from nsb_swarm.protocol.messages import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -502,3 +504,103 @@ def test_a_swarm_of_states_is_refused_where_one_state_would_be():
     for name, value in bad.items():
         with pytest.raises(ProtocolError):
             encode_sensed_states(**{**good, name: value})
+
+
+# --- the short path of pose decoding ---------------------------------------------------------------------
+
+_EDGES = [-1, 0, 1, 5, 6, 2**63 - 1, 2**63, 2**64 - 1, True, False, None, 1.0, -0.0, 5e-324, 1e308]
+_EDGES += [math.nan, math.inf, -math.inf, 1e9, -1e9, "1", "pose", [], [1.0], [1.0, 2.0], {}]
+_ODD = st.one_of(
+    st.sampled_from(_EDGES),
+    st.floats(),
+    st.integers(min_value=-(2**63), max_value=2**64 - 1),
+    st.text(max_size=3),
+)
+_ODD_POSITIONS = st.one_of(
+    st.lists(st.one_of(st.sampled_from(_EDGES), st.floats()), max_size=3),
+    st.lists(st.lists(st.floats(), max_size=2), max_size=2),
+    _ODD,
+)
+
+
+@st.composite
+def _pose_maps(draw) -> dict:
+    """Pose maps as any sender might write them: each field kept well-formed, dropped or given an odd
+    value (edge numbers, other msgpack types), and sometimes a field too many."""
+    well_formed = {
+        "v": PROTOCOL_VERSION,
+        "type": "pose",
+        "robot_id": draw(st.integers(0, 5)),
+        "tick": draw(st.sampled_from([0, 7, 2**63 - 1])),
+        "t": draw(finite),
+        "position": draw(vec2),
+        "stamp": draw(finite),
+    }
+    data = {}
+    for name, value in well_formed.items():
+        change = draw(st.sampled_from(["keep"] * 4 + ["drop", "odd"]))
+        if change == "keep":
+            data[name] = value
+        elif change == "odd":
+            data[name] = draw(_ODD_POSITIONS if name == "position" else _ODD)
+    if draw(st.booleans()) and draw(st.booleans()):
+        data["extra"] = 1
+    return data
+
+
+def _outcome(decoder, payload: bytes):
+    """What ``decoder`` makes of ``payload``: the message's canonical bytes and array flags, or the
+    error's reason and kind."""
+    try:
+        msg = decoder(payload)
+    except ProtocolError as error:
+        return ("refused", error.reason, error.kind)
+    return ("accepted", encode(msg), msg.position.dtype, msg.position.flags.writeable)
+
+
+def _same_decision(data: dict, n_robots: int, robot_id: int) -> None:
+    from nsb_swarm.protocol.messages import _decode_map
+
+    payload = msgpack.packb(data, use_bin_type=True)
+    full = _outcome(lambda p: _decode_map(unpack_map(p), Pose, n_robots, robot_id), payload)
+    assert _outcome(lambda p: decode(p, Pose, n_robots, robot_id), payload) == full
+
+
+_WELL_FORMED_POSE = {"v": PROTOCOL_VERSION, "type": "pose", "robot_id": 2, "tick": 7, "t": 0.7}
+_WELL_FORMED_POSE |= {"position": [1.5, -0.0], "stamp": 1.7e9}
+
+
+@pytest.mark.parametrize("field", [*_WELL_FORMED_POSE, "extra"])
+def test_the_short_pose_path_decides_as_the_full_path_does_for_each_odd_field(field):
+    """``decode`` takes a short path for well-formed poses: with any one field dropped or odd (every edge
+    value, in the position too), it accepts the same poses bit for bit and refuses the rest with the
+    full path's reason, whatever the swarm size and the key's robot id."""
+    spoiled = [{k: v for k, v in _WELL_FORMED_POSE.items() if k != field}]
+    for value in _EDGES:
+        spoiled.append({**_WELL_FORMED_POSE, field: value})
+        if field == "position":
+            spoiled += [
+                {**_WELL_FORMED_POSE, field: [value, 2.0]},
+                {**_WELL_FORMED_POSE, field: [1.0, value]},
+            ]
+    for data in spoiled:
+        rid = data.get("robot_id")
+        for robot_id in {-1, 2, rid if type(rid) is int else 0}:
+            for n_robots in (1, 3, 2**63):
+                _same_decision(data, n_robots, robot_id)
+
+
+@settings(max_examples=500)
+@given(data=_pose_maps(), n_robots=st.integers(1, 6), robot_id=st.integers(-1, 6))
+def test_the_short_pose_path_decides_as_the_full_path_does(data, n_robots, robot_id):
+    """The same for maps with several fields odd at once."""
+    _same_decision(data, n_robots, robot_id)
+
+
+def test_the_short_pose_path_takes_well_formed_poses():
+    """The short path is the one taken for a pose as encode writes it (else it would save nothing)."""
+    from nsb_swarm.protocol.messages import _plain_pose
+
+    pose = Pose(robot_id=2, tick=7, t=0.7, position=np.array([1.5, -0.0]), stamp=1.7e9)
+    short = _plain_pose(unpack_map(encode(pose)), 3, 2)
+    assert short == pose and encode(short) == encode(pose) and not short.position.flags.writeable
