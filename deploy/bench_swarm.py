@@ -420,80 +420,141 @@ def run(args) -> int:
     return 0
 
 
+SWARM_RUNS = ("swarm", "compact")
+"""The swarm runs of a round: all-to-all, and (unless --no-compact) with a compact-support mu."""
+
+RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}
+"""Where a size's row keeps the median, over its rounds, of each swarm's rate over the baseline's."""
+
+
 def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
-    """The baseline, the all-to-all swarm, (unless --no-compact) the compact-support swarm and the
-    baseline again at N = n; the ratios are taken against the mean of the two baselines."""
+    """``args.rounds`` rounds at N = n, each the baseline and then the swarms, and the baseline once more
+    at the end. This machine's load moves both rates by a fifth within minutes, so each swarm run is
+    compared with the baseline runs just before and after it (their mean), and the size's figures are
+    the medians over the rounds; the row keeps every run."""
     topology, timing = topology_for(n, args.topology), timing_for(n)
     row: dict[str, Any] = {"ticks": ticks, "topology": topology, "timing": dataclasses.asdict(timing)}
-
-    def raw() -> dict[str, Any]:
-        return bench_raw(n, ticks, args.warmup, topology, timing)
-
-    runs = {"raw": raw, "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing)}
-    if args.compact:
-        runs["compact"] = lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU, timing)
-    runs["raw_after"] = raw
-    for name, measure in runs.items():
-        try:
-            row[name] = measure()
-        except MEASUREMENT_ERRORS as error:
-            # a run that cannot be measured here is reported as such, and the others still are
-            row[name] = {"error": f"{type(error).__name__}: {error}"}
-            print(f"N={n:4d}  {name} not measured: {row[name]['error']}", flush=True)
-    baselines = _baselines(row)
-    if baselines:
-        row["raw_ticks_per_s"] = float(np.mean(baselines))
-    for name in ("swarm", "compact"):
-        if "ticks_per_s" in row.get(name, {}) and baselines:
-            row[RATIO_KEYS[name]] = row[name]["ticks_per_s"] / row["raw_ticks_per_s"]
+    row["rounds"] = args.rounds
+    measures = {
+        "raw": lambda: bench_raw(n, ticks, args.warmup, topology, timing),
+        "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing),
+        "compact": lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU, timing),
+    }
+    names = ["swarm", "compact"] if args.compact else ["swarm"]
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in ["raw", *names]}
+    for k in range(args.rounds + 1):
+        for name in ["raw", *names] if k < args.rounds else ["raw"]:
+            runs[name].append(_measured(n, name, measures[name]))
+    row.update(runs)
+    row.update(_summary(runs))
     print(_row(n, row), flush=True)
-    if "compact_ratio" in row:
+    if "compact_ratio" in row and "swarm_ticks_per_s" in row:
         print(_compact_row(n, row), flush=True)
     return row
 
 
-RATIO_KEYS = {"swarm": "ratio", "compact": "compact_ratio"}
-"""Where a row keeps each swarm's rate over the baseline's (``raw_ticks_per_s``)."""
+def _measured(n: int, name: str, measure) -> dict[str, Any]:
+    """One run's figures, or (a run that cannot be measured here) why not: the others still are."""
+    try:
+        return measure()
+    except MEASUREMENT_ERRORS as error:
+        failed = {"error": f"{type(error).__name__}: {error}"}
+        print(f"N={n:4d}  {name} not measured: {failed['error']}", flush=True)
+        return failed
 
-BASELINE_RUNS = ("raw", "raw_after")
-"""The baseline runs of a size, before and after the swarms': this machine's load moves the baseline
-more than the swarm (by a fifth between two runs an hour apart), so the ratio uses their mean and the
-row keeps both."""
+
+def _summary(runs: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Medians of a size's runs: each swarm's rate, the baseline's, and each swarm's ratios round by
+    round (a round's ratio needs its swarm run and at least one of the baseline runs around it)."""
+    summary: dict[str, Any] = {}
+    raw = _rates(runs["raw"])
+    if raw:
+        summary["raw_ticks_per_s"] = float(np.median(raw))
+    for name in SWARM_RUNS:
+        if name not in runs:
+            continue
+        rates = _rates(runs[name])
+        if rates:
+            summary[f"{name}_ticks_per_s"] = float(np.median(rates))
+        ratios = _round_ratios(runs[name], runs["raw"])
+        summary[f"{RATIO_KEYS[name]}s"] = ratios
+        known = [ratio for ratio in ratios if ratio is not None]
+        if known:
+            summary[RATIO_KEYS[name]] = float(np.median(known))
+    return summary
 
 
-def _baselines(row: dict) -> list[float]:
-    """The rates of the baseline runs of ``row`` that could be measured, ticks/s."""
-    return [row[name]["ticks_per_s"] for name in BASELINE_RUNS if "ticks_per_s" in row.get(name, {})]
+def _rates(runs: list[dict[str, Any]]) -> list[float]:
+    """The rates of the runs that could be measured, ticks/s."""
+    return [run["ticks_per_s"] for run in runs if "ticks_per_s" in run]
+
+
+def _round_ratios(swarm: list[dict[str, Any]], raw: list[dict[str, Any]]) -> list[float | None]:
+    """Round k's swarm rate over the mean of baseline runs k and k + 1 (None where not measured)."""
+    ratios: list[float | None] = []
+    for k, run in enumerate(swarm):
+        around = _rates(raw[k : k + 2])
+        measured = "ticks_per_s" in run and around
+        ratios.append(run["ticks_per_s"] / float(np.mean(around)) if measured else None)
+    return ratios
 
 
 MEASUREMENT_ERRORS = (TimeoutError, RuntimeError, OSError, queue.Empty)
 """What a run that could not be measured raises (a mesh that did not form, a run past its time)."""
 
 
+def _agents(runs: list[dict[str, Any]]) -> dict[str, float]:
+    """Per-robot CPU and memory over the measured runs: mean of the means, highest of the highs."""
+    measured = [run["agents"] for run in runs if "agents" in run]
+    return {
+        "cpu_ms_per_tick_mean": float(np.mean([a["cpu_ms_per_tick_mean"] for a in measured])),
+        "rss_mb_mean": float(np.mean([a["rss_mb_mean"] for a in measured])),
+        "rss_mb_max": float(max(a["rss_mb_max"] for a in measured)),
+        "uss_mb_mean": float(np.mean([a["uss_mb_mean"] for a in measured])),
+    }
+
+
+def _spread(values: list[float | None]) -> str:
+    known = [value for value in values if value is not None]
+    return f"{min(known):.2f}-{max(known):.2f}" if known else "n/a"
+
+
 def _row(n: int, row: dict) -> str:
-    s, baselines = row["swarm"], _baselines(row)
-    rates = " / ".join(f"{rate:.1f}" for rate in baselines)
-    raw = f"raw {rates} ticks/s" if baselines else "raw not measured"
-    if "error" in s:
+    swarm = [run for run in row["swarm"] if "ticks_per_s" in run]
+    raw = f"raw {row['raw_ticks_per_s']:.1f}" if "raw_ticks_per_s" in row else "raw not measured"
+    if not swarm:
         return f"N={n:4d}  swarm not measured  {raw}"
-    ratio = f"ratio {row['ratio']:.2f}" if "ratio" in row else "ratio n/a"
+    ratio = f"ratio {row['ratio']:.2f} ({_spread(row['ratios'])})" if "ratio" in row else "ratio n/a"
+    agents = _agents(swarm)
+    joins = [run["join_s"] for run in swarm]
     return (
-        f"N={n:4d}  swarm {s['ticks_per_s']:7.1f} ticks/s  {raw}  "
-        f"{ratio}  join {s['join_s']:.2f} s  "
-        f"agent CPU {s['agents']['cpu_ms_per_tick_mean']:.2f} ms/tick  "
-        f"RSS {s['agents']['rss_mb_mean']:.0f} MB (USS {s['agents']['uss_mb_mean']:.0f} MB)  "
-        f"deliveries/tick {s['messages_per_tick']['delivered']}"
+        f"N={n:4d}  swarm {row['swarm_ticks_per_s']:7.1f}  {raw} ticks/s  {ratio}  "
+        f"join {max(joins):.2f} s  agent CPU {agents['cpu_ms_per_tick_mean']:.2f} ms/tick  "
+        f"RSS {agents['rss_mb_mean']:.0f} MB (max {agents['rss_mb_max']:.0f}, USS "
+        f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
+        f"  (medians of {row['rounds']} rounds)"
     )
 
 
 def _compact_row(n: int, row: dict) -> str:
-    c, s = row["compact"], row["swarm"]
-    speedup = c["ticks_per_s"] / s["ticks_per_s"]
+    compact = [run for run in row["compact"] if "ticks_per_s" in run]
+    speedup = row["compact_ticks_per_s"] / row["swarm_ticks_per_s"]
+    heard = compact[0]["messages_per_tick"]["poses_heard"]
+    all_heard = next(run for run in row["swarm"] if "ticks_per_s" in run)["messages_per_tick"]["poses_heard"]
     return (
-        f"N={n:4d}  compact-support mu: {c['ticks_per_s']:7.1f} ticks/s (x{speedup:.2f} vs all-to-all, "
-        f"{row['compact_ratio']:.2f} of raw)  poses heard/tick "
-        f"{c['messages_per_tick']['poses_heard']:.0f} vs {s['messages_per_tick']['poses_heard']:.0f}"
+        f"N={n:4d}  compact-support mu: {row['compact_ticks_per_s']:7.1f} ticks/s (x{speedup:.2f} vs "
+        f"all-to-all, {row['compact_ratio']:.2f} of raw, {_spread(row['compact_ratios'])})  "
+        f"poses heard/tick {heard:.0f} vs {all_heard:.0f}"
     )
+
+
+def _positive(text: str) -> int:
+    import argparse
+
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def add_arguments(parser) -> None:
@@ -519,6 +580,13 @@ def add_arguments(parser) -> None:
         choices=TOPOLOGY_CHOICES,
         default="auto",
         help=f"topology of every run of a size, baseline included (default {AUTO_TOPOLOGY})",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=_positive,
+        default=3,
+        metavar="R",
+        help="rounds per size (baseline, then the swarms), the figures being their medians (default 3)",
     )
     parser.add_argument(
         "--no-compact",

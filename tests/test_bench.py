@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -38,16 +39,21 @@ def test_bench_controller_writes_its_figures(tmp_path):
 @pytest.mark.timeout(180)
 def test_bench_swarm_writes_its_figures(tmp_path):
     out = tmp_path / "swarm.json"
-    _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--out", str(out))
+    _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--rounds", "2", "--out", str(out))
     row = json.loads(out.read_text())["sizes"]["3"]
-    for run in ("raw", "swarm", "compact", "raw_after"):
-        assert row[run]["ticks_per_s"] > 0
-        assert row[run]["agents"]["rss_mb_mean"] > 0
-    assert row["swarm"]["deadline_misses"] == 0
-    assert row["swarm"]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
-    baseline = (row["raw"]["ticks_per_s"] + row["raw_after"]["ticks_per_s"]) / 2  # before and after
-    assert row["raw_ticks_per_s"] == pytest.approx(baseline)
-    assert row["ratio"] == pytest.approx(row["swarm"]["ticks_per_s"] / baseline) and row["topology"] == "peer"
+    assert [len(row[run]) for run in ("raw", "swarm", "compact")] == [3, 2, 2]  # baseline around each round
+    for run in (*row["raw"], *row["swarm"], *row["compact"]):
+        assert run["ticks_per_s"] > 0
+        assert run["agents"]["rss_mb_mean"] > 0
+    assert all(run["deadline_misses"] == 0 for run in row["swarm"])
+    assert row["swarm"][0]["messages_per_tick"]["poses_heard"] == pytest.approx(3 * 2, abs=0.5)
+    raw = [run["ticks_per_s"] for run in row["raw"]]
+    for name, ratio in (("swarm", "ratio"), ("compact", "compact_ratio")):
+        # each round against the baseline runs just before and after it; the size's figure their median
+        ratios = [run["ticks_per_s"] / ((raw[k] + raw[k + 1]) / 2) for k, run in enumerate(row[name])]
+        assert row[f"{ratio}s"] == pytest.approx(ratios)
+        assert row[ratio] == pytest.approx(float(np.median(ratios)))
+    assert row["raw_ticks_per_s"] == pytest.approx(float(np.median(raw))) and row["topology"] == "peer"
 
 
 @pytest.mark.network
@@ -65,13 +71,15 @@ def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
         "--topology",
         "router",
         "--no-compact",
+        "--rounds",
+        "1",
         "--out",
         str(out),
     )
     row = json.loads(out.read_text())["sizes"]["3"]
     assert row["topology"] == "router"
-    assert row["raw"]["ticks_per_s"] > 0 and row["swarm"]["ticks_per_s"] > 0
-    assert row["swarm"]["deadline_misses"] == 0
+    assert row["raw"][0]["ticks_per_s"] > 0 and row["swarm"][0]["ticks_per_s"] > 0
+    assert row["swarm"][0]["deadline_misses"] == 0
 
 
 @pytest.mark.network
@@ -89,9 +97,21 @@ def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_
     bench_swarm.add_arguments(parser)
     out = tmp_path / "swarm.json"
     args = parser.parse_args(
-        ["--robots", "3", "--ticks", "20", "--warmup", "5", "--no-compact", "--out", str(out)]
+        [
+            "--robots",
+            "3",
+            "--ticks",
+            "20",
+            "--warmup",
+            "5",
+            "--no-compact",
+            "--rounds",
+            "1",
+            "--out",
+            str(out),
+        ]
     )
     assert bench_swarm.run(args) == 0
     row = json.loads(out.read_text())["sizes"]["3"]
-    assert row["raw"]["error"].startswith("RuntimeError: raw baseline: 1 of 3 robots")
-    assert row["swarm"]["ticks_per_s"] > 0 and "ratio" not in row
+    assert all(run["error"].startswith("RuntimeError: raw baseline: 1 of 3 robots") for run in row["raw"])
+    assert row["swarm"][0]["ticks_per_s"] > 0 and row["ratios"] == [None] and "ratio" not in row
