@@ -9,6 +9,9 @@ import sys
 import numpy as np
 import pytest
 
+ONE_SHORT_ROUND = ["--robots", "3", "--ticks", "20", "--warmup", "5", "--no-compact", "--rounds", "1"]
+"""bench swarm flags for one round of a 3-robot baseline and swarm, 20 ticks each."""
+
 
 def _bench(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "nsb_swarm.deploy.cli", "bench", *args], check=True, timeout=170)
@@ -60,22 +63,7 @@ def test_bench_swarm_writes_its_figures(tmp_path):
 @pytest.mark.timeout(180)
 def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
     out = tmp_path / "swarm.json"
-    _bench(
-        "swarm",
-        "--robots",
-        "3",
-        "--ticks",
-        "20",
-        "--warmup",
-        "5",
-        "--topology",
-        "router",
-        "--no-compact",
-        "--rounds",
-        "1",
-        "--out",
-        str(out),
-    )
+    _bench("swarm", *ONE_SHORT_ROUND, "--topology", "router", "--out", str(out))
     row = json.loads(out.read_text())["sizes"]["3"]
     assert row["topology"] == "router"
     assert row["raw"][0]["ticks_per_s"] > 0 and row["swarm"][0]["ticks_per_s"] > 0
@@ -96,21 +84,7 @@ def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_
     parser = argparse.ArgumentParser()
     bench_swarm.add_arguments(parser)
     out = tmp_path / "swarm.json"
-    args = parser.parse_args(
-        [
-            "--robots",
-            "3",
-            "--ticks",
-            "20",
-            "--warmup",
-            "5",
-            "--no-compact",
-            "--rounds",
-            "1",
-            "--out",
-            str(out),
-        ]
-    )
+    args = parser.parse_args([*ONE_SHORT_ROUND, "--out", str(out)])
     assert bench_swarm.run(args) == 0
     row = json.loads(out.read_text())["sizes"]["3"]
     assert all(run["error"].startswith("RuntimeError: raw baseline: 1 of 3 robots") for run in row["raw"])
