@@ -21,6 +21,7 @@ from nsb_swarm.protocol.bridge import InboxClosedError
 from nsb_swarm.protocol.config import (
     QOS,
     STREAMS,
+    SWARM_SETTINGS,
     add_zenoh_arguments,
     parse_override,
     stream_qos,
@@ -57,6 +58,18 @@ def test_default_config_is_loopback_without_multicast_and_with_a_short_lease():
     assert _json(config, "connect/endpoints") == []
     assert _json(config, "scouting/multicast/enabled") is False
     assert _json(config, "transport/link/tx/lease") == 1500
+
+
+def test_swarm_settings_apply_without_a_file_and_overrides_win(tmp_path):
+    """Shared memory off and 16 KB batches by default; a file is taken as it is; --cfg wins."""
+    default = zenoh_config(overrides=["transport/link/rx/buffer_size:32768"])
+    for key, value in SWARM_SETTINGS.items():
+        assert _json(default, key) == (32768 if key == "transport/link/rx/buffer_size" else value)
+    path = tmp_path / "z.json5"
+    path.write_text('{mode: "peer"}')
+    from_file = zenoh_config(config_file=path)
+    for key in SWARM_SETTINGS:
+        assert from_file.get_json(key) == zenoh.Config().get_json(key)
 
 
 def test_config_arguments_are_applied():
