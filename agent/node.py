@@ -54,7 +54,8 @@ from nsb_swarm.protocol.messages import (
     Telemetry,
     decode_scenario,
     encode,
-    plausible,
+    plausible_xy,
+    pose_fields,
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
@@ -230,14 +231,14 @@ class NeighbourTable:
         self.ticks = np.full(n_robots, -1, dtype=np.int64)
         self.times = np.full(n_robots, np.nan)
 
-    def update(self, pose: Pose) -> bool:
-        """Keep ``pose`` if it is newer than what the table holds; returns whether it was kept."""
-        j = pose.robot_id
-        if pose.tick <= self.ticks[j]:
+    def update(self, robot_id: int, tick: int, t: float, x: float, y: float) -> bool:
+        """Keep robot ``robot_id``'s pose of ``tick`` (time ``t``, s; position (x, y), m) if it is newer
+        than what the table holds; returns whether it was kept."""
+        if tick <= self.ticks[robot_id]:
             return False
-        self.positions[j] = pose.position
-        self.ticks[j] = pose.tick
-        self.times[j] = pose.t
+        self.positions[robot_id] = (x, y)
+        self.ticks[robot_id] = tick
+        self.times[robot_id] = t
         return True
 
     def missing(self, expected: np.ndarray, tick: int) -> np.ndarray:
@@ -479,13 +480,21 @@ class RobotNode:
         message = stats.decode_or_count(item.payload, cls, self.n, key=item.key, robot_id=robot_id)
         if message is None:
             return None
-        if not on_the_clock(message.tick, message.t, self.scenario.dt):
-            stats.refuse(CLOCK_CHECK, f"a message on {item.key} whose time is not its tick's")
-            return None
-        if not plausible(message.position):
-            stats.refuse(RANGE_CHECK, f"a message on {item.key} placing a robot beyond {POSITION_BOUND_M} m")
-            return None
-        return message
+        x, y = message.position.tolist()
+        return message if self._in_time_and_place(stats, item.key, message.tick, message.t, x, y) else None
+
+    def _in_time_and_place(
+        self, stats: StreamStats, key: str, tick: int, t: float, x: float, y: float
+    ) -> bool:
+        """Whether a received state or pose (tick, time t in s, position (x, y) in m) is ``on_the_clock``
+        and ``plausible``; else it is refused as invalid."""
+        if not on_the_clock(tick, t, self.scenario.dt):
+            stats.refuse(CLOCK_CHECK, f"a message on {key} whose time is not its tick's")
+            return False
+        if not plausible_xy(x, y):
+            stats.refuse(RANGE_CHECK, f"a message on {key} placing a robot beyond {POSITION_BOUND_M} m")
+            return False
+        return True
 
     def _handle_state(self, item: Sample) -> None:
         state = self._decode_timed("state", item, SensedState, self.i)
@@ -502,10 +511,25 @@ class RobotNode:
             self.counts["commands_resent"] += 1
 
     def _handle_pose(self, item: Sample) -> None:
-        # (never our own: PoseSubscriptions keeps it out of the swarm-wide subscription)
-        pose = self._decode_timed("pose", item, Pose, self.robot_of(item.key))
-        if pose is not None and not self.table.update(pose):
-            self.stats["pose"].dropped += 1  # an older or repeated pose
+        """Fold a neighbour's pose into the table (never our own: ``PoseSubscriptions`` keeps it out).
+
+        A pose in the form conforming senders write is read by ``pose_fields`` (N - 1 of them a tick);
+        any other payload gets the full ``decode``, which accepts it or says why not.
+        """
+        j, stats = self.robot_of(item.key), self.stats["pose"]
+        fields = pose_fields(item.payload, self.n, j)
+        if fields is not None:
+            stats.received += 1
+            tick, t, x, y, _ = fields
+            if not self._in_time_and_place(stats, item.key, tick, t, x, y):
+                return
+        else:
+            pose = self._decode_timed("pose", item, Pose, j)
+            if pose is None:
+                return
+            tick, t, (x, y) = pose.tick, pose.t, pose.position.tolist()
+        if not self.table.update(j, tick, t, x, y):
+            stats.dropped += 1  # an older or repeated pose
 
     def _drain(self) -> None:
         for item in self.events.drain():

@@ -52,6 +52,9 @@ __all__ = [
     "encode_scenario",
     "encode_sensed_states",
     "plausible",
+    "plausible_xy",
+    "pose_fields",
+    "PoseFields",
 ]
 
 CONTROL_KINDS = ("start", "stop", "pause", "resume")
@@ -306,7 +309,11 @@ RANGE_CHECK = "range"
 def plausible(position: np.ndarray) -> bool:
     """Whether ``position`` (metres, shape (2,)) is within ``POSITION_BOUND_M`` of the origin on both
     axes (checked on Python floats: a robot checks every pose it hears)."""
-    x, y = position.tolist()
+    return plausible_xy(*position.tolist())
+
+
+def plausible_xy(x: float, y: float) -> bool:
+    """``plausible`` of the position (x, y), metres."""
     return abs(x) < POSITION_BOUND_M and abs(y) < POSITION_BOUND_M
 
 
@@ -431,12 +438,25 @@ def _decode_map(
     return msg
 
 
-def _plain_pose(data: dict[str, Any], n_robots: int, robot_id: int) -> Pose | None:
-    """The pose in ``data`` if it is one ``decode`` accepts in the form every conforming sender writes
-    (Python int ids and ticks, float times and coordinates), checked in one pass; None for anything else,
-    which then takes the full path and its precise error. Every robot decodes N - 1 poses a tick, so
-    this short path is a large share of its work; tests compare it with the full path on generated maps.
+PoseFields = tuple[int, float, float, float, float]
+"""A pose's (tick, t, x, y, stamp), as ``pose_fields`` reads them."""
+
+
+def pose_fields(payload: bytes | bytearray | memoryview, n_robots: int, robot_id: int) -> PoseFields | None:
+    """The (tick, t, x, y, stamp) of the pose in ``payload`` if ``decode(payload, Pose, n_robots,
+    robot_id)`` accepts it and it has the form every conforming sender writes (Python int ids and ticks,
+    float times and coordinates), read in one pass; None for anything else, whose verdict (the pose, or
+    the error) only ``decode`` gives. Every robot reads N - 1 poses a tick: this is the cheap way.
     """
+    try:
+        data = unpack_map(payload)
+    except ProtocolError:
+        return None
+    return _plain_pose_fields(data, n_robots, robot_id)
+
+
+def _plain_pose_fields(data: dict[str, Any], n_robots: int, robot_id: int) -> PoseFields | None:
+    """``pose_fields`` of the unpacked map ``data``."""
     if data.keys() != _wire_keys(Pose):
         return None
     version, tag, rid, tick, t = data["v"], data["type"], data["robot_id"], data["tick"], data["t"]
@@ -461,10 +481,19 @@ def _plain_pose(data: dict[str, Any], n_robots: int, robot_id: int) -> Pose | No
     x, y = position
     if not (type(x) is float and type(y) is float and math.isfinite(x) and math.isfinite(y)):
         return None
-    array = np.array(position)
-    array.setflags(write=False)
+    return tick, t, x, y, stamp
+
+
+def _plain_pose(data: dict[str, Any], n_robots: int, robot_id: int) -> Pose | None:
+    """The pose of ``_plain_pose_fields``, built without the field-by-field checks it has passed."""
+    fields = _plain_pose_fields(data, n_robots, robot_id)
+    if fields is None:
+        return None
+    tick, t, x, y, stamp = fields
+    position = np.array((x, y))
+    position.setflags(write=False)
     pose = object.__new__(Pose)
-    pose.__dict__.update(robot_id=rid, tick=tick, t=t, position=array, stamp=stamp)
+    pose.__dict__.update(robot_id=data["robot_id"], tick=tick, t=t, position=position, stamp=stamp)
     return pose
 
 

@@ -9,6 +9,7 @@ import asyncio
 import json
 import math
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -315,17 +316,30 @@ async def test_truncated_payloads_are_counted_invalid_one_for_one():
     )
 
 
-async def play_with_forgeries(sc, forgeries: list[tuple[str, object, str]]):
-    """Play ``sc`` while a foreign transport sends ``forgeries`` (key, message, stream) when tick 10
-    starts, before the tick's own states, so they come ahead of the genuine messages; the run must be
-    the reference's all the same."""
+def written_with_integers(message) -> bytes:
+    """``message`` as an encoder that writes integral floats as integers would (valid: receivers accept
+    integers for numbers), which a robot's short pose path leaves to the full decode."""
+
+    def ints(value):
+        if isinstance(value, list):
+            return [ints(item) for item in value]
+        integral = isinstance(value, float) and value.is_integer() and abs(value) < 2**63
+        return int(value) if integral else value
+
+    return msgpack.packb({key: ints(value) for key, value in msgpack.unpackb(encode(message)).items()})
+
+
+async def play_with_forgeries(sc, forgeries: list[tuple[str, object, str]], writer=encode):
+    """Play ``sc`` while a foreign transport sends ``forgeries`` (key, message, stream), written by
+    ``writer``, when tick 10 starts, before the tick's own states, so they come ahead of the genuine
+    messages; the run must be the reference's all the same."""
     harness = Harness(sc)
     forger = MemoryTransport(harness.bus)
 
     def forge(tick: int, t: float) -> None:
         if tick == 10:
             for key, message, stream in forgeries:
-                forger.put(key, encode(message), stream)
+                forger.put(key, writer(message), stream)
 
     try:
         result = await harness.play(harness.world(tick_listeners=[forge]))
@@ -335,14 +349,19 @@ async def play_with_forgeries(sc, forgeries: list[tuple[str, object, str]]):
     return result
 
 
-async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody():
+WRITERS = pytest.mark.parametrize("writer", [encode, written_with_integers], ids=["floats", "integers"])
+
+
+@WRITERS
+async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody(writer):
     sc = scenario(horizon=2.0)
     # A flipped byte in the tick that still decodes: from the far future, on the clock of tick 10.
     pose = Pose(robot_id=1, tick=9999, t=1.0, position=[0.0, 0.0], stamp=0.0)
     state = SensedState(
         9999, 1.0, 2, np.zeros(2), np.zeros((0, 2)), np.zeros(0), sc.goal, np.array([0, 1, 3])
     )
-    result = await play_with_forgeries(sc, [(KEYS.pose(1), pose, "pose"), (KEYS.state(2), state, "state")])
+    forgeries = [(KEYS.pose(1), pose, "pose"), (KEYS.state(2), state, "state")]
+    result = await play_with_forgeries(sc, forgeries, writer)
     counters = result.robot_counters
     assert counters[0]["pose.invalid"] == counters[3]["pose.invalid"] == 1
     assert counters[2]["state.invalid"] == 1
@@ -350,7 +369,8 @@ async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_
     assert not on_the_clock(101, 10.0, 0.1)
 
 
-async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody():
+@WRITERS
+async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(writer):
     """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
     sc = scenario(horizon=2.0)
     pose = Pose(robot_id=1, tick=10, t=1.0, position=[1e12, 0.0], stamp=0.0)
@@ -358,7 +378,7 @@ async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody():
         0, 10, [1e300, 0.0], [True, True, True], 0.0, 1.0, False, False, 20, 0.0, False, None, 0.0
     )
     result = await play_with_forgeries(
-        sc, [(KEYS.pose(1), pose, "pose"), (KEYS.command(0), command, "command")]
+        sc, [(KEYS.pose(1), pose, "pose"), (KEYS.command(0), command, "command")], writer
     )
     assert all(counters["pose.invalid"] == 1 for i, counters in result.robot_counters.items() if i != 1)
     assert result.stats["command"]["invalid"] == 1

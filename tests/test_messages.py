@@ -32,6 +32,7 @@ from nsb_swarm.protocol.messages import (
     encode,
     encode_scenario,
     encode_sensed_states,
+    pose_fields,
 )
 from nsb_swarm.protocol.stats import StreamStats
 
@@ -564,6 +565,11 @@ def _same_decision(data: dict, n_robots: int, robot_id: int) -> None:
     payload = msgpack.packb(data, use_bin_type=True)
     full = _outcome(lambda p: _decode_map(unpack_map(p), Pose, n_robots, robot_id), payload)
     assert _outcome(lambda p: decode(p, Pose, n_robots, robot_id), payload) == full
+    fields = pose_fields(payload, n_robots, robot_id)
+    if fields is not None:  # only for a pose the full path accepts, and then its very values
+        tick, t, x, y, stamp = fields
+        read = Pose(robot_id=robot_id, tick=tick, t=t, position=np.array([x, y]), stamp=stamp)
+        assert full[0] == "accepted" and encode(read) == full[1]
 
 
 _WELL_FORMED_POSE = {"v": PROTOCOL_VERSION, "type": "pose", "robot_id": 2, "tick": 7, "t": 0.7}
@@ -604,3 +610,5 @@ def test_the_short_pose_path_takes_well_formed_poses():
     pose = Pose(robot_id=2, tick=7, t=0.7, position=np.array([1.5, -0.0]), stamp=1.7e9)
     short = _plain_pose(unpack_map(encode(pose)), 3, 2)
     assert short == pose and encode(short) == encode(pose) and not short.position.flags.writeable
+    assert pose_fields(encode(pose), 3, 2) == (7, 0.7, 1.5, -0.0, 1.7e9)
+    assert pose_fields(b"\xc1", 3, 2) is None  # not msgpack: the full path says so
