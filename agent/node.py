@@ -327,6 +327,7 @@ class RobotNode:
             ``world_returns`` (a world came back and the robot started over).
         belief: the robot's own position as this tick's command uses it, m (``Alterations.believed``).
         told: the position this tick's pose tells the swarm, m (``Alterations.published``).
+        commanding: set once the robot has sent its first command (it has joined a running swarm).
     """
 
     def __init__(
@@ -363,6 +364,7 @@ class RobotNode:
         self.last_command: bytes | None = None
         self.belief: np.ndarray | None = None
         self.told: np.ndarray | None = None
+        self.commanding = asyncio.Event()
 
     def stop(self, reason: str) -> None:
         """Ask the node to finish (from a signal handler, say)."""
@@ -562,6 +564,7 @@ class RobotNode:
             if self.epoch == epoch:  # else the world went and came back meanwhile: start over
                 self._send_command(state)
                 self.done = state.tick
+                self.commanding.set()
                 # The next tick's message faults go in force now: in lockstep every robot has switched
                 # before the world announces that tick, so none of its messages meets the old set.
                 self._switch_faults(state.tick + 1)

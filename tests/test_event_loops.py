@@ -1,14 +1,16 @@
 """The event loops a node process can run on (``processes.run_event_loop``): each runs the node's
-coroutine to its end, and the asyncio bridge wakes it from a foreign thread on either."""
+coroutine to its end, and the asyncio bridge wakes it from a foreign thread on either; and the
+process's memory hand-back after start-up."""
 
 from __future__ import annotations
 
 import asyncio
+import sys
 import threading
 
 import pytest
 
-from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS, run_event_loop
+from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS, release_free_memory, run_event_loop
 from nsb_swarm.protocol.bridge import Inbox
 
 pytestmark = pytest.mark.timeout(30)
@@ -65,3 +67,8 @@ def test_an_unknown_event_loop_is_refused() -> None:
 
     with pytest.raises(ValueError, match="event loop must be one of"):
         run_event_loop(main, "tornado")
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="glibc's malloc_trim")
+def test_free_memory_is_given_back_on_linux() -> None:
+    assert release_free_memory() is True

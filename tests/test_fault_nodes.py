@@ -614,3 +614,15 @@ def test_resume_recording_keeps_each_crashed_file_under_the_next_free_name(tmp_p
         assert (tmp_path / f"run.{k}.mcap").exists() and not (tmp_path / "run.mcap").exists()
     with pytest.raises(FileNotFoundError):
         resume_recording(tmp_path)
+
+
+async def test_a_robot_says_once_it_has_sent_its_first_command():
+    """``commanding`` (the cue for a robot process to give back its start-up memory) is set by the
+    first command, not before: a robot with no world sends none."""
+    harness = Harness(scenario(horizon=0.5))
+    alone = harness.start_robot(0)
+    await asyncio.sleep(0.05)
+    assert not alone.commanding.is_set()
+    harness.kill_robot(0)
+    await harness.play()
+    assert len(harness.robots) == ROBOTS and all(r.commanding.is_set() for r in harness.robots.values())
