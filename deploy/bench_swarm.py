@@ -440,7 +440,7 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
         "swarm": lambda: bench_lockstep(n, ticks, args.warmup, topology, timing=timing),
         "compact": lambda: bench_lockstep(n, ticks, args.warmup, topology, COMPACT_MU, timing),
     }
-    names = ["swarm", "compact"] if args.compact else ["swarm"]
+    names = list(SWARM_RUNS) if args.compact else ["swarm"]
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in ["raw", *names]}
     for k in range(args.rounds + 1):
         for name in ["raw", *names] if k < args.rounds else ["raw"]:

@@ -119,8 +119,8 @@ def release_free_memory() -> bool:
 
     A robot that joins a large swarm sets up a link to every peer at once and takes in all their
     declarations: a burst of allocations freed soon after, which the C heap would otherwise keep. Once
-    it computes its first command the robot gives that back (at 41 robots, the last to join held about
-    3 MB more than the first; ad-hoc runs).
+    it computes its first command the robot gives that back (at 41 robots the last to join held up to
+    6 MB more than the first; ad-hoc runs).
     """
     try:
         trim = ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
