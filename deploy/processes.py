@@ -35,11 +35,11 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_JOIN_TIMEOUT = 3
 
-EVENT_LOOPS = ("uvloop", "asyncio")
-"""The event loops a process can run on: uvloop (libuv, the default where it is installed: a loaded swarm
-ticks about 10 % faster on it) or the standard library's asyncio loop."""
+EVENT_LOOPS = ("uvloop", "asyncio") if find_spec("uvloop") is not None else ("asyncio",)
+"""The event loops a process can run on here: uvloop (libuv; installed except on Windows, and then the
+default: a loaded swarm ticks about 10 % faster on it) and the standard library's asyncio loop."""
 
-DEFAULT_EVENT_LOOP = "uvloop" if find_spec("uvloop") is not None else "asyncio"
+DEFAULT_EVENT_LOOP = EVENT_LOOPS[0]
 
 
 def run_event_loop(main: Callable[[], Coroutine[Any, Any, int]], event_loop: str = DEFAULT_EVENT_LOOP) -> int:
@@ -48,13 +48,13 @@ def run_event_loop(main: Callable[[], Coroutine[Any, Any, int]], event_loop: str
     Raises:
         ValueError: an unknown event loop.
     """
+    if event_loop not in EVENT_LOOPS:
+        raise ValueError(f"event loop must be one of {EVENT_LOOPS}, got {event_loop!r}")
     if event_loop == "uvloop":
         import uvloop
 
         return uvloop.run(main())
-    if event_loop == "asyncio":
-        return asyncio.run(main())
-    raise ValueError(f"event loop must be one of {EVENT_LOOPS}, got {event_loop!r}")
+    return asyncio.run(main())
 
 
 def _on_signals(loop: asyncio.AbstractEventLoop, stop: Callable[[str], None]) -> None:
