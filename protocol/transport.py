@@ -15,15 +15,16 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
+from typing import NamedTuple
 
 from nsb_swarm.protocol.bridge import Inbox
 
 _LOG = logging.getLogger("nsb_swarm.protocol")
 
 
-@dataclass(frozen=True)
-class Sample:
-    """One publication (or query reply) as received.
+class Sample(NamedTuple):
+    """One publication (or query reply) as received; a named tuple, the cheapest record to build for
+    every sample a process hears.
 
     Attributes:
         key: the concrete key it was published on.

@@ -84,8 +84,10 @@ class ZenohTransport(Transport):
     def subscribe_callback(self, keyexpr: str, callback: Callable[[Sample], None]) -> Handle:
         self._check_open()
 
+        put = zenoh.SampleKind.PUT
+
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if sample.kind == put:
                 callback(Sample(str(sample.key_expr), sample.payload.to_bytes()))
 
         subscriber = self._session.declare_subscriber(validate_keyexpr(keyexpr), on_sample)
