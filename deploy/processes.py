@@ -15,7 +15,6 @@ import asyncio
 import collections
 import contextlib
 import ctypes
-import ctypes.util
 import json
 import logging
 import os
@@ -122,9 +121,9 @@ def release_free_memory() -> bool:
     it computes its first command the robot gives that back (at 41 robots the last to join held up to
     6 MB more than the first; ad-hoc runs).
     """
-    try:
-        trim = ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
-    except (OSError, AttributeError, TypeError):
+    try:  # the process's own symbols (libc's among them): find_library would run ldconfig in a subprocess
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
         return False
     trim(0)
     return True
