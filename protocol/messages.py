@@ -401,9 +401,6 @@ def decode(
         robot_id: when given, the message's ``robot_id`` must equal it (pass the id of the key the
             message came on, ``Keys.robot_id(sample.key)``, so no robot can speak for another).
 
-    A pose (``expected`` Pose, with ``n_robots`` and ``robot_id``) as conforming senders write it takes a
-    short path (``_plain_pose``) to the same result.
-
     Returns:
         The message, with every field validated.
 
@@ -411,20 +408,6 @@ def decode(
         ProtocolError: the first problem found, with a reason naming it.
     """
     data = unpack_map(payload)
-    if expected is Pose and n_robots is not None and robot_id is not None:
-        pose = _plain_pose(data, n_robots, robot_id)
-        if pose is not None:
-            return pose
-    return _decode_map(data, expected, n_robots, robot_id)
-
-
-def _decode_map(
-    data: dict[str, Any],
-    expected: type[Message] | tuple[type[Message], ...] | None,
-    n_robots: int | None,
-    robot_id: int | None,
-) -> Message:
-    """``decode`` of the unpacked map ``data``: every check, in order, with the first failure's reason."""
     cls = _message_class(data, expected)
     if data.keys() != _wire_keys(cls):  # else every field is there and nothing more
         _check_field_names(cls.TYPE, data, _names(cls))
@@ -482,19 +465,6 @@ def _plain_pose_fields(data: dict[str, Any], n_robots: int, robot_id: int) -> Po
     if not (type(x) is float and type(y) is float and math.isfinite(x) and math.isfinite(y)):
         return None
     return tick, t, x, y, stamp
-
-
-def _plain_pose(data: dict[str, Any], n_robots: int, robot_id: int) -> Pose | None:
-    """The pose of ``_plain_pose_fields``, built without the field-by-field checks it has passed."""
-    fields = _plain_pose_fields(data, n_robots, robot_id)
-    if fields is None:
-        return None
-    tick, t, x, y, stamp = fields
-    position = np.array((x, y))
-    position.setflags(write=False)
-    pose = object.__new__(Pose)
-    pose.__dict__.update(robot_id=data["robot_id"], tick=tick, t=t, position=position, stamp=stamp)
-    return pose
 
 
 def _check_version(data: Mapping[str, Any]) -> None:

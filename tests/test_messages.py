@@ -16,7 +16,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nsb_swarm.protocol.codec import unpack_map
 from nsb_swarm.protocol.messages import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -560,11 +559,8 @@ def _outcome(decoder, payload: bytes):
 
 
 def _same_decision(data: dict, n_robots: int, robot_id: int) -> None:
-    from nsb_swarm.protocol.messages import _decode_map
-
     payload = msgpack.packb(data, use_bin_type=True)
-    full = _outcome(lambda p: _decode_map(unpack_map(p), Pose, n_robots, robot_id), payload)
-    assert _outcome(lambda p: decode(p, Pose, n_robots, robot_id), payload) == full
+    full = _outcome(lambda p: decode(p, Pose, n_robots, robot_id), payload)
     fields = pose_fields(payload, n_robots, robot_id)
     if fields is not None:  # only for a pose the full path accepts, and then its very values
         tick, t, x, y, stamp = fields
@@ -578,9 +574,10 @@ _WELL_FORMED_POSE |= {"position": [1.5, -0.0], "stamp": 1.7e9}
 
 @pytest.mark.parametrize("field", [*_WELL_FORMED_POSE, "extra"])
 def test_the_short_pose_path_decides_as_the_full_path_does_for_each_odd_field(field):
-    """``decode`` takes a short path for well-formed poses: with any one field dropped or odd (every edge
-    value, in the position too), it accepts the same poses bit for bit and refuses the rest with the
-    full path's reason, whatever the swarm size and the key's robot id."""
+    """``pose_fields`` is the robots' short path for well-formed poses: with any one field dropped or odd
+    (every edge value, in the position too), it reads only poses ``decode`` accepts, and then exactly
+    decode's values (bit for bit), whatever the swarm size and the key's robot id; the rest it leaves
+    to ``decode``."""
     spoiled = [{k: v for k, v in _WELL_FORMED_POSE.items() if k != field}]
     for value in _EDGES:
         spoiled.append({**_WELL_FORMED_POSE, field: value})
@@ -605,10 +602,6 @@ def test_the_short_pose_path_decides_as_the_full_path_does(data, n_robots, robot
 
 def test_the_short_pose_path_takes_well_formed_poses():
     """The short path is the one taken for a pose as encode writes it (else it would save nothing)."""
-    from nsb_swarm.protocol.messages import _plain_pose
-
     pose = Pose(robot_id=2, tick=7, t=0.7, position=np.array([1.5, -0.0]), stamp=1.7e9)
-    short = _plain_pose(unpack_map(encode(pose)), 3, 2)
-    assert short == pose and encode(short) == encode(pose) and not short.position.flags.writeable
     assert pose_fields(encode(pose), 3, 2) == (7, 0.7, 1.5, -0.0, 1.7e9)
     assert pose_fields(b"\xc1", 3, 2) is None  # not msgpack: the full path says so
