@@ -64,6 +64,8 @@ def _nearest_error(scene: Scene) -> np.ndarray:
 
 def _obstacle_error_sq(scene: Scene, params: ControllerParams, active: np.ndarray) -> np.ndarray:
     """sigma~_o^2 summed over the obstacle task's rows, 0 where the task is inactive or absent."""
+    if not active.any():  # the sum below is then +0.0 everywhere
+        return 0.0 if not scene.robots else np.zeros(scene.robots)
     rows = obstacle_rows(scene, params.obstacle_mode) & active[..., None]
     error = scene.targets.error
     return linalg.ordered_sum(np.where(rows, error * error, 0.0))
@@ -77,7 +79,7 @@ def _independence(
     N_o is the exact rank-revealing projector whatever the pseudo-inverse mode: the condition is about
     the Jacobians (the rank of [J_o; J_g]), not about how the controller inverts them.
     """
-    if obstacle is None:
+    if obstacle is None or not obstacle.active.any():
         return np.ones(scene.robots)
     j_g = goal_direction(scene, params.goal_epsilon)
     free = linalg.null_apply(linalg.svd_projector(obstacle.gram, params.pinv_tolerance), j_g)
