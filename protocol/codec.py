@@ -187,7 +187,7 @@ class Array(FieldKind):
     def _check_leaf_values(self, name: str, value: list) -> None:
         if self._kind == "f" and not all(map(math.isfinite, value)):
             raise ProtocolError(f"field {name!r}: contains a non-finite number")
-        if self._kind == "i" and not all(0 <= item < _INT_LIMIT for item in value):
+        if self._kind == "i" and value and not (min(value) >= 0 and max(value) < _INT_LIMIT):
             raise ProtocolError(f"field {name!r}: integers must be in [0, 2**63)")
 
     def _check_values(self, name: str, array: np.ndarray) -> None:

@@ -173,7 +173,8 @@ class SensedState(Message):
     neighbours: np.ndarray = _wire(Array((None,), np.int64), "ids of the neighbours to hear this tick")
 
     def _check(self) -> None:
-        if self.robot_id in self.neighbours or (np.diff(self.neighbours) <= 0).any():
+        ids = self.neighbours.tolist()
+        if self.robot_id in ids or ids != sorted(set(ids)):  # strictly ascending, own id absent
             raise ProtocolError(_NEIGHBOURS_RULE)
         self._check_sizes(self.obstacles, self.d_o)
 

@@ -263,6 +263,15 @@ _GOOD_POSE = msgpack.packb(_pose_map())
             "'neighbours': integers must be in [0, 2**63)",
         ),
         (
+            msgpack.packb(_state_map(neighbours=[-1, 2])),
+            "value",
+            "'neighbours': integers must be in [0, 2**63)",
+        ),
+        *(
+            (msgpack.packb(_state_map(neighbours=ids)), "value", "'neighbours' must be ascending ids other")
+            for ids in ([0, 1], [1, 0], [2, 1], [1, 1], [1, 2, 2], [3, 2, 5])  # own id 0, not ascending
+        ),
+        (
             msgpack.packb(_state_map(obstacles=[[1.0, float("nan")]])),
             "value",
             "'obstacles': contains a non-finite",
