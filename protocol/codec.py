@@ -282,3 +282,12 @@ def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ProtocolError(f"payload is a msgpack {_type_name(data)}, not a map", "envelope")
     return data
+
+
+def peek_map(payload: bytes | bytearray | memoryview) -> dict[str, Any] | None:
+    """The map ``unpack_map`` would return, or None where it would raise (without saying why)."""
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except Exception:  # as in unpack_map
+        return None
+    return data if type(data) is dict else None

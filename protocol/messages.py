@@ -28,6 +28,7 @@ from nsb_swarm.protocol.codec import (
     RealMap,
     Text,
     pack,
+    peek_map,
     unpack_map,
 )
 from nsb_swarm.protocol.keys import PROTOCOL_VERSION
@@ -425,6 +426,8 @@ def decode(
 PoseFields = tuple[int, float, float, float, float]
 """A pose's (tick, t, x, y, stamp), as ``pose_fields`` reads them."""
 
+_POSE_KEYS = _wire_keys(Pose)
+
 
 def pose_fields(payload: bytes | bytearray | memoryview, n_robots: int, robot_id: int) -> PoseFields | None:
     """The (tick, t, x, y, stamp) of the pose in ``payload`` if ``decode(payload, Pose, n_robots,
@@ -432,16 +435,8 @@ def pose_fields(payload: bytes | bytearray | memoryview, n_robots: int, robot_id
     float times and coordinates), read in one pass; None for anything else, whose verdict (the pose, or
     the error) only ``decode`` gives. Every robot reads N - 1 poses a tick: this is the cheap way.
     """
-    try:
-        data = unpack_map(payload)
-    except ProtocolError:
-        return None
-    return _plain_pose_fields(data, n_robots, robot_id)
-
-
-def _plain_pose_fields(data: dict[str, Any], n_robots: int, robot_id: int) -> PoseFields | None:
-    """``pose_fields`` of the unpacked map ``data``."""
-    if data.keys() != _wire_keys(Pose):
+    data = peek_map(payload)
+    if data is None or data.keys() != _POSE_KEYS:
         return None
     version, tag, rid, tick, t = data["v"], data["type"], data["robot_id"], data["tick"], data["t"]
     position, stamp = data["position"], data["stamp"]
