@@ -139,7 +139,7 @@ def _raw_ticks(session, run: str, n: int, ticks: int, sizes: dict, inbox, joined
             except queue.Empty:
                 return {"error": f"{n - got} commands of tick {k} did not come within 30 s"}
     stamps.append(time.monotonic())
-    return {"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps]}
+    return {"join_s": join_s, "tick_wall_s": [s - stamps[0] for s in stamps], "clock_origin_s": stamps[0]}
 
 
 def mesh_timeout_s(n: int) -> float:
@@ -227,6 +227,9 @@ def _raw_agent(endpoint: str, topology: str, lease_s: float, run: str, i: int, n
 class ProcessSampler:
     """CPU time and memory of a set of processes, sampled while they run (they exit at the end).
 
+    Every sample's CPU times are kept with the time they were read (``series``), so that the steady part
+    of a run can be told from its start-up (``steady_cpu``).
+
     Memory is read at most every ``MEMORY_PERIOD_S``: reading a process's unique memory parses its
     smaps, about 0.2 ms of CPU taken from the swarm being measured, per process and sample.
     """
@@ -243,6 +246,7 @@ class ProcessSampler:
             except psutil.Error:
                 continue
         self.cpu: dict[str, float] = {}
+        self.series: list[tuple[float, dict[str, float]]] = []
         self.rss: dict[str, int] = {}
         self.uss: dict[str, int] = {}
         self.memory_read = -math.inf
@@ -265,6 +269,21 @@ class ProcessSampler:
                     self.uss[name] = max(self.uss.get(name, 0), memory.uss)
             except psutil.Error:
                 continue
+        self.series.append((now, dict(self.cpu)))
+
+
+def steady_cpu(
+    series: list[tuple[float, dict[str, float]]], start_s: float, end_s: float, rate: float
+) -> dict[str, float]:
+    """Each process's CPU per tick, ms, between the first and the last sample taken within
+    [start_s, end_s] (``time.monotonic()`` seconds), at ``rate`` ticks per second: the steady cost,
+    without the start-up that the run's total CPU includes. Empty with fewer than two such samples."""
+    inside = [(t, cpu) for t, cpu in series if start_s <= t <= end_s]
+    if len(inside) < 2 or not rate > 0:
+        return {}
+    (t0, first), (t1, last) = inside[0], inside[-1]
+    ticks = rate * (t1 - t0)
+    return {name: (last[name] - first[name]) / ticks * 1e3 for name in last if name in first}
 
 
 def _watch(swarm: Swarm, world, sampler: ProcessSampler, timeout_s: float) -> None:
@@ -284,14 +303,25 @@ def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
     return (len(stamps) - 1 - warmup) / (stamps[-1] - stamps[warmup])
 
 
-def _per_agent(sampler: ProcessSampler, prefix: str, ticks: int) -> dict[str, float]:
-    names = [name for name in sampler.cpu if name.startswith(prefix)]
+def _steady(sampler: ProcessSampler, origin_s: float, stamps: list[float], warmup: int) -> dict[str, float]:
+    """``steady_cpu`` from tick ``warmup`` to the last (``stamps``: seconds from ``origin_s``)."""
+    if len(stamps) <= warmup + 1:
+        return {}
+    window = (origin_s + stamps[warmup], origin_s + stamps[-1])
+    return steady_cpu(sampler.series, *window, _steady_rate(stamps, warmup))
+
+
+def _per_agent(sampler: ProcessSampler, ticks: int, steady: dict[str, float]) -> dict[str, float]:
+    """The robot processes' CPU (over the whole run, and ``steady``) and memory."""
+    names = [name for name in sampler.cpu if name.startswith("robot")]
     cpu = np.array([sampler.cpu[name] for name in names])
     rss = np.array([sampler.rss[name] for name in names]) / 2**20
     uss = np.array([sampler.uss[name] for name in names]) / 2**20
+    per_tick = [steady[name] for name in names if name in steady]
     return {
         "cpu_s_mean": float(cpu.mean()),
         "cpu_ms_per_tick_mean": float(cpu.mean() / ticks * 1e3),
+        "cpu_ms_per_tick_steady_mean": float(np.mean(per_tick)) if per_tick else float("nan"),
         "rss_mb_mean": float(rss.mean()),
         "rss_mb_max": float(rss.max()),
         "uss_mb_mean": float(uss.mean()),
@@ -359,10 +389,12 @@ def bench_raw(
         out = results.get(timeout=10)
     if "error" in out:
         raise RuntimeError(f"raw baseline: {out['error']}")
+    steady = _steady(sampler, out["clock_origin_s"], out["tick_wall_s"], warmup)
     return {
         "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
         "join_s": out["join_s"],
-        "agents": _per_agent(sampler, "robot", ticks),
+        "agents": _per_agent(sampler, ticks, steady),
+        "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
         "message_bytes": sizes,
     }
 
@@ -392,12 +424,14 @@ def bench_lockstep(
     reports = [robot["pose.received"] for robot in network["robots"].values()]
     poses_heard = float(np.mean(reports)) * n / ticks if reports else float("nan")
     stamps = network["tick_wall_s"]
+    steady = _steady(sampler, network["clock_origin_s"], stamps, warmup)
     return {
         "ticks_per_s": _steady_rate(stamps, warmup),
         "join_s": network["join_s"],
         "ready_s": network["join_s"] + (stamps[1] - stamps[0] if len(stamps) > 1 else float("nan")),
         "deadline_misses": network["deadline_misses"],
-        "agents": _per_agent(sampler, "robot", ticks),
+        "agents": _per_agent(sampler, ticks, steady),
+        "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
         "messages_per_tick": {
             "sent": n + 1 + n + n,  # tick + states + poses + commands
             # tick to N, N states, the poses the robots heard (N (N-1) when all hear all), N commands
@@ -508,6 +542,7 @@ def _agents(runs: list[dict[str, Any]]) -> dict[str, float]:
     measured = [run["agents"] for run in runs if "agents" in run]
     return {
         "cpu_ms_per_tick_mean": float(np.mean([a["cpu_ms_per_tick_mean"] for a in measured])),
+        "cpu_ms_per_tick_steady_mean": float(np.mean([a["cpu_ms_per_tick_steady_mean"] for a in measured])),
         "rss_mb_mean": float(np.mean([a["rss_mb_mean"] for a in measured])),
         "rss_mb_max": float(max(a["rss_mb_max"] for a in measured)),
         "uss_mb_mean": float(np.mean([a["uss_mb_mean"] for a in measured])),
@@ -526,10 +561,12 @@ def _row(n: int, row: dict) -> str:
         return f"N={n:4d}  swarm not measured  {raw}"
     ratio = f"ratio {row['ratio']:.2f} ({_spread(row['ratios'])})" if "ratio" in row else "ratio n/a"
     agents = _agents(swarm)
+    world = float(np.mean([run["world_cpu_ms_per_tick_steady"] for run in swarm]))
     joins = [run["join_s"] for run in swarm]
     return (
         f"N={n:4d}  swarm {row['swarm_ticks_per_s']:7.1f}  {raw} ticks/s  {ratio}  "
-        f"join {max(joins):.2f} s  agent CPU {agents['cpu_ms_per_tick_mean']:.2f} ms/tick  "
+        f"join {max(joins):.2f} s  agent CPU {agents['cpu_ms_per_tick_steady_mean']:.2f} ms/tick steady "
+        f"({agents['cpu_ms_per_tick_mean']:.2f} with start-up), world {world:.2f}  "
         f"RSS {agents['rss_mb_mean']:.0f} MB (max {agents['rss_mb_max']:.0f}, USS "
         f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
         f"  (medians of {row['rounds']} rounds)"

@@ -306,6 +306,7 @@ def write_world_result(result, out_dir: Path) -> dict:
         "robots": {str(i): counters for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,
         "tick_wall_s": result.tick_wall_s,
+        "clock_origin_s": result.clock_origin_s,
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
     return metrics

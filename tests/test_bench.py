@@ -63,11 +63,32 @@ def test_bench_swarm_writes_its_figures(tmp_path):
 @pytest.mark.timeout(180)
 def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
     out = tmp_path / "swarm.json"
-    _bench("swarm", *ONE_SHORT_ROUND, "--topology", "router", "--out", str(out))
+    # the swarm long enough (~1.5 s) for several CPU samples after the warm-up: its steady CPU per tick
+    _bench("swarm", *ONE_SHORT_ROUND, "--ticks", "400", "--topology", "router", "--out", str(out))
     row = json.loads(out.read_text())["sizes"]["3"]
     assert row["topology"] == "router"
     assert row["raw"][0]["ticks_per_s"] > 0 and row["swarm"][0]["ticks_per_s"] > 0
     assert row["swarm"][0]["deadline_misses"] == 0
+    swarm = row["swarm"][0]
+    agents = swarm["agents"]  # steady: without start-up, so not above the whole run's (noise aside)
+    assert 0 < agents["cpu_ms_per_tick_steady_mean"] < 1.5 * agents["cpu_ms_per_tick_mean"]
+    assert 0 < swarm["world_cpu_ms_per_tick_steady"] < 1e3
+
+
+def test_steady_cpu_is_taken_between_the_samples_inside_the_window():
+    from nsb_swarm.deploy.bench_swarm import steady_cpu
+
+    series = [
+        (0.0, {"world": 0.0, "robot 0": 0.0}),
+        (1.0, {"world": 0.5, "robot 0": 2.0}),  # start-up: a lot of CPU, no ticks yet
+        (2.0, {"world": 0.6, "robot 0": 2.1}),
+        (3.0, {"world": 0.7, "robot 0": 2.2, "robot 1": 0.1}),  # robot 1 first sampled here
+        (4.0, {"world": 0.8, "robot 0": 2.3, "robot 1": 0.2}),
+    ]
+    got = steady_cpu(series, 1.5, 4.0, rate=10.0)  # samples at 2, 3, 4 s: 20 ticks
+    assert got == pytest.approx({"world": 0.2 / 20 * 1e3, "robot 0": 0.2 / 20 * 1e3})
+    assert steady_cpu(series, 3.5, 4.0, rate=10.0) == {}  # one sample: no interval to measure
+    assert steady_cpu(series, 0.0, 4.0, rate=0.0) == {}
 
 
 @pytest.mark.network

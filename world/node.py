@@ -168,7 +168,8 @@ class WorldFaults:
 class WorldResult:
     """What a world run produced: the run, membership changes and per-stream counters.
 
-    ``wall_s``, ``ticks_per_s``, ``tick_wall_s`` and the counters are this process's own; ``run``,
+    ``wall_s``, ``ticks_per_s``, ``tick_wall_s`` and the counters are this process's own (``tick_wall_s``
+    counts from ``clock_origin_s``, the host's ``time.monotonic()`` once the swarm had joined); ``run``,
     ``membership`` and ``faults`` include what a crashed predecessor recorded (``resumed_from`` is the
     tick this world started at, None when it started the run).
     """
@@ -182,6 +183,7 @@ class WorldResult:
     join_s: float
     stop_reason: str
     tick_wall_s: list[float]
+    clock_origin_s: float
     faults: list[dict]
     fault_counters: dict[str, float]
     resumed_from: int | None
@@ -314,6 +316,7 @@ class WorldNode:
             join_s=joined - start,
             stop_reason=self.stop_reason or "horizon reached",
             tick_wall_s=[t - joined for t in self.tick_started],
+            clock_origin_s=joined,
             faults=self.fault_log,
             fault_counters=self.scheduled.counters() if self.scheduled is not None else {},
             resumed_from=self.resumed_from,
