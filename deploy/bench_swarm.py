@@ -228,7 +228,8 @@ class ProcessSampler:
     """CPU time and memory of a set of processes, sampled while they run (they exit at the end).
 
     Every sample's CPU times are kept with the time they were read (``series``), so that the steady part
-    of a run can be told from its start-up (``steady_cpu``).
+    of a run can be told from its start-up (``steady_cpu``). With the memory, the robots' CPU times are
+    also read thread by thread, summed by ``THREAD_GROUPS`` (``thread_series``).
 
     Memory is read at most every ``MEMORY_PERIOD_S``: reading a process's unique memory parses its
     smaps, about 0.2 ms of CPU taken from the swarm being measured, per process and sample.
@@ -247,6 +248,7 @@ class ProcessSampler:
                 continue
         self.cpu: dict[str, float] = {}
         self.series: list[tuple[float, dict[str, float]]] = []
+        self.thread_series: list[tuple[float, dict[str, float]]] = []
         self.rss: dict[str, int] = {}
         self.uss: dict[str, int] = {}
         self.memory_read = -math.inf
@@ -259,6 +261,7 @@ class ProcessSampler:
         memory_due = now - self.memory_read >= self.MEMORY_PERIOD_S
         if memory_due:
             self.memory_read = now
+        threads: dict[str, float] = {}
         for name, proc in self.procs.items():
             try:
                 times = proc.cpu_times()
@@ -267,9 +270,40 @@ class ProcessSampler:
                     memory = proc.memory_full_info()
                     self.rss[name] = max(self.rss.get(name, 0), memory.rss)
                     self.uss[name] = max(self.uss.get(name, 0), memory.uss)
+                if memory_due and name.startswith("robot"):
+                    for group, cpu in thread_groups(proc).items():
+                        threads[f"{name}/{group}"] = cpu
             except psutil.Error:
                 continue
         self.series.append((now, dict(self.cpu)))
+        if threads:
+            self.thread_series.append((now, threads))
+
+
+THREAD_GROUPS = ("main", "callbacks", "zenoh")
+"""A robot process's threads: its main thread (the event loop; the baseline's blocking loop), the other
+Python threads (where Zenoh runs Python callbacks), and Zenoh's own (named rx-0, tx-0, net-0 ...)."""
+
+
+def thread_groups(proc) -> dict[str, float]:
+    """CPU seconds so far of a ``psutil.Process``'s threads by ``THREAD_GROUPS`` (Linux thread names;
+    elsewhere every thread but the main one counts as Zenoh's)."""
+    python = _thread_name(proc.pid, proc.pid)
+    cpu = dict.fromkeys(THREAD_GROUPS, 0.0)
+    for thread in proc.threads():
+        if thread.id == proc.pid:
+            group = "main"
+        else:
+            group = "callbacks" if _thread_name(proc.pid, thread.id) == python else "zenoh"
+        cpu[group] += thread.user_time + thread.system_time
+    return cpu
+
+
+def _thread_name(pid: int, tid: int) -> str | None:
+    try:
+        return Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+    except OSError:
+        return None
 
 
 def steady_cpu(
@@ -303,25 +337,31 @@ def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
     return (len(stamps) - 1 - warmup) / (stamps[-1] - stamps[warmup])
 
 
-def _steady(sampler: ProcessSampler, origin_s: float, stamps: list[float], warmup: int) -> dict[str, float]:
-    """``steady_cpu`` from tick ``warmup`` to the last (``stamps``: seconds from ``origin_s``)."""
+def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> dict[str, float]:
+    """``steady_cpu`` of ``series`` from tick ``warmup`` to the last (``stamps``: seconds from
+    ``origin_s``)."""
     if len(stamps) <= warmup + 1:
         return {}
     window = (origin_s + stamps[warmup], origin_s + stamps[-1])
-    return steady_cpu(sampler.series, *window, _steady_rate(stamps, warmup))
+    return steady_cpu(series, *window, _steady_rate(stamps, warmup))
 
 
-def _per_agent(sampler: ProcessSampler, ticks: int, steady: dict[str, float]) -> dict[str, float]:
-    """The robot processes' CPU (over the whole run, and ``steady``) and memory."""
+def _per_agent(
+    sampler: ProcessSampler, ticks: int, steady: dict[str, float], threads: dict[str, float]
+) -> dict[str, Any]:
+    """The robot processes' CPU (over the whole run, and ``steady``, also by thread group: ``threads``)
+    and memory."""
     names = [name for name in sampler.cpu if name.startswith("robot")]
     cpu = np.array([sampler.cpu[name] for name in names])
     rss = np.array([sampler.rss[name] for name in names]) / 2**20
     uss = np.array([sampler.uss[name] for name in names]) / 2**20
     per_tick = [steady[name] for name in names if name in steady]
+    by_group = {group: [v for k, v in threads.items() if k.endswith(f"/{group}")] for group in THREAD_GROUPS}
     return {
         "cpu_s_mean": float(cpu.mean()),
         "cpu_ms_per_tick_mean": float(cpu.mean() / ticks * 1e3),
-        "cpu_ms_per_tick_steady_mean": float(np.mean(per_tick)) if per_tick else float("nan"),
+        "cpu_ms_per_tick_steady_mean": _mean(per_tick),
+        "threads_ms_per_tick_steady_mean": {group: _mean(values) for group, values in by_group.items()},
         "rss_mb_mean": float(rss.mean()),
         "rss_mb_max": float(rss.max()),
         "uss_mb_mean": float(uss.mean()),
@@ -389,11 +429,12 @@ def bench_raw(
         out = results.get(timeout=10)
     if "error" in out:
         raise RuntimeError(f"raw baseline: {out['error']}")
-    steady = _steady(sampler, out["clock_origin_s"], out["tick_wall_s"], warmup)
+    clock = (out["clock_origin_s"], out["tick_wall_s"], warmup)
+    steady = _steady(sampler.series, *clock)
     return {
         "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
         "join_s": out["join_s"],
-        "agents": _per_agent(sampler, ticks, steady),
+        "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
         "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
         "message_bytes": sizes,
     }
@@ -424,13 +465,14 @@ def bench_lockstep(
     reports = [robot["pose.received"] for robot in network["robots"].values()]
     poses_heard = float(np.mean(reports)) * n / ticks if reports else float("nan")
     stamps = network["tick_wall_s"]
-    steady = _steady(sampler, network["clock_origin_s"], stamps, warmup)
+    clock = (network["clock_origin_s"], stamps, warmup)
+    steady = _steady(sampler.series, *clock)
     return {
         "ticks_per_s": _steady_rate(stamps, warmup),
         "join_s": network["join_s"],
         "ready_s": network["join_s"] + (stamps[1] - stamps[0] if len(stamps) > 1 else float("nan")),
         "deadline_misses": network["deadline_misses"],
-        "agents": _per_agent(sampler, ticks, steady),
+        "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
         "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
         "messages_per_tick": {
             "sent": n + 1 + n + n,  # tick + states + poses + commands
@@ -484,6 +526,7 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
     print(_row(n, row), flush=True)
     if "compact_ratio" in row and "swarm_ticks_per_s" in row:
         print(_compact_row(n, row), flush=True)
+    print(_threads_row(n, row), flush=True)
     return row
 
 
@@ -571,6 +614,26 @@ def _row(n: int, row: dict) -> str:
         f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
         f"  (medians of {row['rounds']} rounds)"
     )
+
+
+def _thread_means(runs: list[dict[str, Any]]) -> dict[str, float]:
+    """Each thread group's steady CPU per robot and tick, ms, averaged over the runs that measured it."""
+    means = {}
+    for group in THREAD_GROUPS:
+        values = [run["agents"]["threads_ms_per_tick_steady_mean"][group] for run in runs if "agents" in run]
+        means[group] = _mean([value for value in values if math.isfinite(value)])
+    return means
+
+
+def _mean(values: list[float]) -> float:
+    """The mean, nan for none."""
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _threads_row(n: int, row: dict) -> str:
+    swarm, raw = _thread_means(row["swarm"]), _thread_means(row["raw"])
+    parts = [f"{group} {swarm[group]:.2f} (raw {raw[group]:.2f})" for group in THREAD_GROUPS]
+    return f"N={n:4d}  robot CPU by thread, ms/tick steady: " + ", ".join(parts)
 
 
 def _compact_row(n: int, row: dict) -> str:

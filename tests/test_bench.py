@@ -110,3 +110,45 @@ def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_
     row = json.loads(out.read_text())["sizes"]["3"]
     assert all(run["error"].startswith("RuntimeError: raw baseline: 1 of 3 robots") for run in row["raw"])
     assert row["swarm"][0]["ticks_per_s"] > 0 and row["ratios"] == [None] and "ratio" not in row
+
+
+def test_a_robot_process_cpu_is_split_by_thread_group():
+    """The main thread, Python threads (named like the process) and threads with names of their own
+    (as Zenoh's rx-0, tx-0 ...) are told apart; each spins here for a known share of CPU."""
+    import threading
+    import time
+    from pathlib import Path
+
+    import psutil
+
+    from nsb_swarm.deploy.bench_swarm import thread_groups
+
+    spun = threading.Barrier(3)
+    release = threading.Event()
+
+    def spin(seconds: float) -> None:
+        end = time.thread_time() + seconds
+        while time.thread_time() < end:
+            pass
+
+    def worker(seconds: float, name: str | None) -> None:
+        if name is not None:  # what a native thread that names itself looks like
+            Path(f"/proc/self/task/{threading.get_native_id()}/comm").write_text(name)
+        spin(seconds)
+        spun.wait()
+        release.wait(10.0)  # alive while sampled: a thread that has ended is no longer listed
+
+    before = thread_groups(psutil.Process())
+    workers = [threading.Thread(target=worker, args=args) for args in ((0.2, None), (0.4, "rx-0"))]
+    for thread in workers:
+        thread.start()
+    spin(0.3)
+    spun.wait(10.0)
+    after = thread_groups(psutil.Process())
+    release.set()
+    for thread in workers:
+        thread.join()
+    used = {group: after[group] - before[group] for group in after}
+    assert used["main"] == pytest.approx(0.3, abs=0.05)
+    assert used["callbacks"] == pytest.approx(0.2, abs=0.05)
+    assert used["zenoh"] == pytest.approx(0.4, abs=0.05)
