@@ -346,6 +346,11 @@ def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> 
     return steady_cpu(series, *window, _steady_rate(stamps, warmup))
 
 
+def _services(steady: dict[str, float]) -> dict[str, float]:
+    """The steady CPU per tick, ms, of the world and (router topology; nan without) the router."""
+    return {f"{name}_cpu_ms_per_tick_steady": steady.get(name, float("nan")) for name in ("world", "router")}
+
+
 def _per_agent(
     sampler: ProcessSampler, ticks: int, steady: dict[str, float], threads: dict[str, float]
 ) -> dict[str, Any]:
@@ -435,7 +440,7 @@ def bench_raw(
         "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
         "join_s": out["join_s"],
         "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
-        "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
+        **_services(steady),
         "message_bytes": sizes,
     }
 
@@ -473,7 +478,7 @@ def bench_lockstep(
         "ready_s": network["join_s"] + (stamps[1] - stamps[0] if len(stamps) > 1 else float("nan")),
         "deadline_misses": network["deadline_misses"],
         "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
-        "world_cpu_ms_per_tick_steady": steady.get("world", float("nan")),
+        **_services(steady),
         "messages_per_tick": {
             "sent": n + 1 + n + n,  # tick + states + poses + commands
             # tick to N, N states, the poses the robots heard (N (N-1) when all hear all), N commands
@@ -604,12 +609,15 @@ def _row(n: int, row: dict) -> str:
         return f"N={n:4d}  swarm not measured  {raw}"
     ratio = f"ratio {row['ratio']:.2f} ({_spread(row['ratios'])})" if "ratio" in row else "ratio n/a"
     agents = _agents(swarm)
-    world = float(np.mean([run["world_cpu_ms_per_tick_steady"] for run in swarm]))
+    world, router = (
+        _mean([run[f"{name}_cpu_ms_per_tick_steady"] for run in swarm]) for name in ("world", "router")
+    )
+    services = f"world {world:.2f}" + (f", router {router:.2f}" if math.isfinite(router) else "")
     joins = [run["join_s"] for run in swarm]
     return (
         f"N={n:4d}  swarm {row['swarm_ticks_per_s']:7.1f}  {raw} ticks/s  {ratio}  "
         f"join {max(joins):.2f} s  agent CPU {agents['cpu_ms_per_tick_steady_mean']:.2f} ms/tick steady "
-        f"({agents['cpu_ms_per_tick_mean']:.2f} with start-up), world {world:.2f}  "
+        f"({agents['cpu_ms_per_tick_mean']:.2f} with start-up), {services}  "
         f"RSS {agents['rss_mb_mean']:.0f} MB (max {agents['rss_mb_max']:.0f}, USS "
         f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
         f"  (medians of {row['rounds']} rounds)"
@@ -632,8 +640,13 @@ def _mean(values: list[float]) -> float:
 
 def _threads_row(n: int, row: dict) -> str:
     swarm, raw = _thread_means(row["swarm"]), _thread_means(row["raw"])
-    parts = [f"{group} {swarm[group]:.2f} (raw {raw[group]:.2f})" for group in THREAD_GROUPS]
+    parts = [f"{group} {_ms(swarm[group])} (raw {_ms(raw[group])})" for group in THREAD_GROUPS]
     return f"N={n:4d}  robot CPU by thread, ms/tick steady: " + ", ".join(parts)
+
+
+def _ms(value: float) -> str:
+    """A figure for the table; n/a where the run was too short to sample it (threads: every second)."""
+    return f"{value:.2f}" if math.isfinite(value) else "n/a"
 
 
 def _compact_row(n: int, row: dict) -> str:

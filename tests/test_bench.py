@@ -73,6 +73,7 @@ def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
     agents = swarm["agents"]  # steady: without start-up, so not above the whole run's (noise aside)
     assert 0 < agents["cpu_ms_per_tick_steady_mean"] < 1.5 * agents["cpu_ms_per_tick_mean"]
     assert 0 < swarm["world_cpu_ms_per_tick_steady"] < 1e3
+    assert 0 < swarm["router_cpu_ms_per_tick_steady"] < 1e3
 
 
 def test_steady_cpu_is_taken_between_the_samples_inside_the_window():
