@@ -32,6 +32,9 @@ pytestmark = pytest.mark.network
 N = 9
 DT = 0.1
 RETRANSMIT = ["--retransmit", "0.03"]
+FAST_RETRIES = ["--retransmit", "0.01"]
+"""For runs where most ticks lose something: such a tick needs a few rounds of retries, and with their
+backoff (doubling, capped at ten times the first) 180 lossy ticks took about 180 s at 30 ms, 55 s at 10."""
 
 
 def settings(horizon: float) -> list[str]:
@@ -85,7 +88,7 @@ at = 20.0
 @pytest.mark.timeout(240)
 def test_under_20_percent_loss_case_a_converges_without_collision(tmp_path):
     horizon = 85.0
-    no_child_failed(*launch_with_faults(tmp_path, horizon, LOSS))
+    no_child_failed(*launch_with_faults(tmp_path, horizon, LOSS, FAST_RETRIES))
     metrics = read_metrics(tmp_path)
     assert metrics["collisions"]["obstacle"]["robots"] == 0
     assert metrics["goal"]["converged"], metrics["goal"]["final_distances"]
@@ -194,7 +197,7 @@ params = { p = 0.2, bytes = 3, streams = "command" }
 
 @pytest.mark.timeout(240)
 def test_corrupted_bytes_are_counted_invalid_and_never_crash_a_process(tmp_path):
-    no_child_failed(*launch_with_faults(tmp_path, 10.0, CORRUPTION))
+    no_child_failed(*launch_with_faults(tmp_path, 10.0, CORRUPTION, FAST_RETRIES))
     for counters in robots(tmp_path).values():
         # a truncated payload never decodes: one invalid state per truncation
         assert counters["state.invalid"] == counters["fault.0-corrupt.state.corrupted"] > 0
