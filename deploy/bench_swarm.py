@@ -293,8 +293,10 @@ def thread_groups(proc) -> dict[str, float]:
     for thread in proc.threads():
         if thread.id == proc.pid:
             group = "main"
+        elif python is not None and _thread_name(proc.pid, thread.id) == python:
+            group = "callbacks"
         else:
-            group = "callbacks" if _thread_name(proc.pid, thread.id) == python else "zenoh"
+            group = "zenoh"
         cpu[group] += thread.user_time + thread.system_time
     return cpu
 
@@ -590,7 +592,7 @@ def _agents(runs: list[dict[str, Any]]) -> dict[str, float]:
     measured = [run["agents"] for run in runs if "agents" in run]
     return {
         "cpu_ms_per_tick_mean": float(np.mean([a["cpu_ms_per_tick_mean"] for a in measured])),
-        "cpu_ms_per_tick_steady_mean": float(np.mean([a["cpu_ms_per_tick_steady_mean"] for a in measured])),
+        "cpu_ms_per_tick_steady_mean": _finite_mean([a["cpu_ms_per_tick_steady_mean"] for a in measured]),
         "rss_mb_mean": float(np.mean([a["rss_mb_mean"] for a in measured])),
         "rss_mb_max": float(max(a["rss_mb_max"] for a in measured)),
         "uss_mb_mean": float(np.mean([a["uss_mb_mean"] for a in measured])),
@@ -610,13 +612,13 @@ def _row(n: int, row: dict) -> str:
     ratio = f"ratio {row['ratio']:.2f} ({_spread(row['ratios'])})" if "ratio" in row else "ratio n/a"
     agents = _agents(swarm)
     world, router = (
-        _mean([run[f"{name}_cpu_ms_per_tick_steady"] for run in swarm]) for name in ("world", "router")
+        _finite_mean([run[f"{name}_cpu_ms_per_tick_steady"] for run in swarm]) for name in ("world", "router")
     )
-    services = f"world {world:.2f}" + (f", router {router:.2f}" if math.isfinite(router) else "")
+    services = f"world {_ms(world)}" + (f", router {_ms(router)}" if math.isfinite(router) else "")
     joins = [run["join_s"] for run in swarm]
     return (
         f"N={n:4d}  swarm {row['swarm_ticks_per_s']:7.1f}  {raw} ticks/s  {ratio}  "
-        f"join {max(joins):.2f} s  agent CPU {agents['cpu_ms_per_tick_steady_mean']:.2f} ms/tick steady "
+        f"join {max(joins):.2f} s  agent CPU {_ms(agents['cpu_ms_per_tick_steady_mean'])} ms/tick steady "
         f"({agents['cpu_ms_per_tick_mean']:.2f} with start-up), {services}  "
         f"RSS {agents['rss_mb_mean']:.0f} MB (max {agents['rss_mb_max']:.0f}, USS "
         f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
@@ -629,13 +631,18 @@ def _thread_means(runs: list[dict[str, Any]]) -> dict[str, float]:
     means = {}
     for group in THREAD_GROUPS:
         values = [run["agents"]["threads_ms_per_tick_steady_mean"][group] for run in runs if "agents" in run]
-        means[group] = _mean([value for value in values if math.isfinite(value)])
+        means[group] = _finite_mean(values)
     return means
 
 
 def _mean(values: list[float]) -> float:
     """The mean, nan for none."""
     return float(np.mean(values)) if values else float("nan")
+
+
+def _finite_mean(values: list[float]) -> float:
+    """The mean of the values that were measured (not nan), nan for none."""
+    return _mean([value for value in values if math.isfinite(value)])
 
 
 def _threads_row(n: int, row: dict) -> str:

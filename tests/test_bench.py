@@ -153,3 +153,13 @@ def test_a_robot_process_cpu_is_split_by_thread_group():
     assert used["main"] == pytest.approx(0.3, abs=0.05)
     assert used["callbacks"] == pytest.approx(0.2, abs=0.05)
     assert used["zenoh"] == pytest.approx(0.4, abs=0.05)
+
+
+def test_without_thread_names_every_other_thread_counts_as_zenoh(monkeypatch):
+    import psutil
+
+    from nsb_swarm.deploy import bench_swarm
+
+    monkeypatch.setattr(bench_swarm, "_thread_name", lambda pid, tid: None)  # no /proc here
+    groups = bench_swarm.thread_groups(psutil.Process())
+    assert groups["main"] > 0 and groups["callbacks"] == 0.0
