@@ -141,7 +141,6 @@ def zenoh_config(
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if not lease_s > 0:
         raise ValueError(f"lease must be positive, got {lease_s} s")
-    defaults = zenoh.Config()
     if config_file is not None:
         config = zenoh.Config.from_file(str(config_file))
     else:
@@ -154,7 +153,7 @@ def zenoh_config(
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    elif config.get_json("listen/endpoints") == defaults.get_json("listen/endpoints"):
+    elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
         # Zenoh's own default listens on every interface ([::]); a local swarm must not.
         config.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
     config.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
