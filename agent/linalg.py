@@ -308,6 +308,12 @@ def as_matrices(m: Sym2) -> np.ndarray:
     return np.stack([np.stack([m.xx, m.xy], -1), np.stack([m.xy, m.yy], -1)], -2)
 
 
+def zeros(shape: tuple[int, ...]) -> np.ndarray | float:
+    """Exactly +0.0 for a per-robot quantity of ``shape``: a Python float without a robot axis (shape
+    ()), an array of zeros with one."""
+    return np.zeros(shape) if shape else 0.0
+
+
 def safe_divide(numerator: np.ndarray | float, denominator: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """numerator / denominator where ``valid``, exactly +0.0 elsewhere, without a division warning.
 

@@ -65,7 +65,7 @@ def _nearest_error(scene: Scene) -> np.ndarray:
 def _obstacle_error_sq(scene: Scene, params: ControllerParams, active: np.ndarray) -> np.ndarray:
     """sigma~_o^2 summed over the obstacle task's rows, 0 where the task is inactive or absent."""
     if not active.any():  # the sum below is then +0.0 everywhere
-        return 0.0 if not scene.robots else np.zeros(scene.robots)
+        return linalg.zeros(scene.robots)
     rows = obstacle_rows(scene, params.obstacle_mode) & active[..., None]
     error = scene.targets.error
     return linalg.ordered_sum(np.where(rows, error * error, 0.0))

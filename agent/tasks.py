@@ -173,7 +173,7 @@ def avoidance(
         The task, with its Gram matrix always computed.
     """
     if not rows.any():  # no row for any robot: what the formulas below give then, exactly +0.0
-        zero = 0.0 if rows.ndim == 1 else np.zeros(rows.shape[:-1])
+        zero = linalg.zeros(rows.shape[:-1])
         return TaskResult(Sym2(zero, zero, zero), Vec2(zero, zero), rows.any(axis=-1))
     jx = linalg.safe_divide(dx, distance, rows)
     jy = linalg.safe_divide(dy, distance, rows)
