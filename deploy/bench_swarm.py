@@ -248,7 +248,7 @@ class ProcessSampler:
                 continue
         self.cpu: dict[str, float] = {}
         self.series: list[tuple[float, dict[str, float]]] = []
-        self.thread_series: list[tuple[float, dict[str, float]]] = []
+        self.thread_series: list[tuple[float, dict[tuple[str, str], float]]] = []
         self.rss: dict[str, int] = {}
         self.uss: dict[str, int] = {}
         self.memory_read = -math.inf
@@ -261,7 +261,7 @@ class ProcessSampler:
         memory_due = now - self.memory_read >= self.MEMORY_PERIOD_S
         if memory_due:
             self.memory_read = now
-        threads: dict[str, float] = {}
+        threads: dict[tuple[str, str], float] = {}
         for name, proc in self.procs.items():
             try:
                 times = proc.cpu_times()
@@ -272,7 +272,7 @@ class ProcessSampler:
                     self.uss[name] = max(self.uss.get(name, 0), memory.uss)
                 if memory_due and name.startswith("robot"):
                     for group, cpu in thread_groups(proc).items():
-                        threads[f"{name}/{group}"] = cpu
+                        threads[(name, group)] = cpu
             except psutil.Error:
                 continue
         self.series.append((now, dict(self.cpu)))
@@ -309,11 +309,12 @@ def _thread_name(pid: int, tid: int) -> str | None:
 
 
 def steady_cpu(
-    series: list[tuple[float, dict[str, float]]], start_s: float, end_s: float, rate: float
-) -> dict[str, float]:
-    """Each process's CPU per tick, ms, between the first and the last sample taken within
-    [start_s, end_s] (``time.monotonic()`` seconds), at ``rate`` ticks per second: the steady cost,
-    without the start-up that the run's total CPU includes. Empty with fewer than two such samples."""
+    series: list[tuple[float, dict[Any, float]]], start_s: float, end_s: float, rate: float
+) -> dict[Any, float]:
+    """The CPU per tick, ms, of each key of ``series`` (a process, or a process and a thread group),
+    between the first and the last sample taken within [start_s, end_s] (``time.monotonic()`` seconds),
+    at ``rate`` ticks per second: the steady cost, without the start-up that the run's total CPU
+    includes. Empty with fewer than two such samples."""
     inside = [(t, cpu) for t, cpu in series if start_s <= t <= end_s]
     if len(inside) < 2 or not rate > 0:
         return {}
@@ -339,7 +340,7 @@ def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
     return (len(stamps) - 1 - warmup) / (stamps[-1] - stamps[warmup])
 
 
-def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> dict[str, float]:
+def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> dict[Any, float]:
     """``steady_cpu`` of ``series`` from tick ``warmup`` to the last (``stamps``: seconds from
     ``origin_s``)."""
     if len(stamps) <= warmup + 1:
@@ -354,7 +355,7 @@ def _services(steady: dict[str, float]) -> dict[str, float]:
 
 
 def _per_agent(
-    sampler: ProcessSampler, ticks: int, steady: dict[str, float], threads: dict[str, float]
+    sampler: ProcessSampler, ticks: int, steady: dict[str, float], threads: dict[tuple[str, str], float]
 ) -> dict[str, Any]:
     """The robot processes' CPU (over the whole run, and ``steady``, also by thread group: ``threads``)
     and memory."""
@@ -363,7 +364,7 @@ def _per_agent(
     rss = np.array([sampler.rss[name] for name in names]) / 2**20
     uss = np.array([sampler.uss[name] for name in names]) / 2**20
     per_tick = [steady[name] for name in names if name in steady]
-    by_group = {group: [v for k, v in threads.items() if k.endswith(f"/{group}")] for group in THREAD_GROUPS}
+    by_group = {group: [v for (_, g), v in threads.items() if g == group] for group in THREAD_GROUPS}
     return {
         "cpu_s_mean": float(cpu.mean()),
         "cpu_ms_per_tick_mean": float(cpu.mean() / ticks * 1e3),
