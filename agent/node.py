@@ -216,10 +216,10 @@ class TickPeriod:
         """The tick under way needed a retry: its length says nothing about the usual tick."""
         self.clean = False
 
-    def retry_interval(self, floor_s: float, retries: int = 0) -> float:
-        """The delay before the next retry, after ``retries`` of them this tick, seconds
-        (``config.retry_delay`` of the usual tick)."""
-        return self.usual.retry_delay(floor_s, retries)
+    def retry_interval(self, floor_s: float, stalled: int = 0) -> float:
+        """The delay before the next retry, after ``stalled`` retries in a row that recovered nothing,
+        seconds (``config.retry_delay`` of the usual tick)."""
+        return self.usual.retry_delay(floor_s, stalled)
 
 
 class NeighbourTable:
@@ -328,6 +328,8 @@ class RobotNode:
         belief: the robot's own position as this tick's command uses it, m (``Alterations.believed``).
         told: the position this tick's pose tells the swarm, m (``Alterations.published``).
         commanding: set once the robot has sent its first command (it has joined a running swarm).
+        asked_again: the world has re-sent the state of the tick under way (our command is late): the
+            robot retries at once instead of after its own, possibly backed-off, retry delay.
     """
 
     def __init__(
@@ -358,6 +360,7 @@ class RobotNode:
         self.world_gone_since: float | None = None
         self.state: SensedState | None = None
         self.done = -1
+        self.asked_again = False
         self.tick_period = TickPeriod()
         self.epoch = 0
         self.last_pose: bytes | None = None
@@ -511,6 +514,8 @@ class RobotNode:
             self.transport.put(self.keys.command(self.i), self.last_command, "command")
             self.stats["command"].sent += 1
             self.counts["commands_resent"] += 1
+        elif state.tick == self.state.tick:
+            self.asked_again = True  # the world waits for our command: retry now, whatever our backoff
 
     def _handle_pose(self, item: Sample) -> None:
         """Fold a neighbour's pose into the table (never our own: ``PoseSubscriptions`` keeps it out).
@@ -593,7 +598,7 @@ class RobotNode:
         deadline = loop.time() + self.options.pose_deadline_s
         if asked:
             await self._ask_for_poses(asked)  # new subscriptions may have missed this tick's poses
-        retries = 0
+        stalled, self.asked_again = 0, False
         next_retry = loop.time() + self.tick_period.retry_interval(self.options.retransmit_s)
         while (missing := self._missing(state)).size and not self.stopping.is_set():
             now = loop.time()
@@ -602,12 +607,15 @@ class RobotNode:
             if now >= deadline:
                 self.counts["pose_deadline_misses"] += 1
                 return
-            if now >= next_retry:
+            if now >= next_retry or self.asked_again:
+                self.asked_again = False
                 self._publish_pose(state)
                 await self._ask_for_poses(missing.tolist())
-                retries += 1  # back off: in a big swarm a slow tick must not become a storm of queries
+                # Answers mean those poses had been sent and lost: ask again soon. No answer means the
+                # neighbours have not sent yet: back off, so that a slow big swarm is not flooded.
+                stalled = 0 if self._missing(state).size < missing.size else stalled + 1
                 self.tick_period.retried()
-                next_retry = loop.time() + self.tick_period.retry_interval(self.options.retransmit_s, retries)
+                next_retry = loop.time() + self.tick_period.retry_interval(self.options.retransmit_s, stalled)
             await self._next_events(timeout=min(deadline, next_retry) - loop.time(), poses=missing.size)
 
     def _missing(self, state: SensedState) -> np.ndarray:

@@ -265,12 +265,17 @@ class UsualTick:
         """Fold in one clean tick's length, s."""
         self.period = 0.8 * self.period + 0.2 * seconds if self.period else seconds
 
-    def retry_delay(self, floor_s: float, retries: int = 0) -> float:
+    def retry_delay(self, floor_s: float, stalled: int = 0) -> float:
         """``retry_delay`` of this usual tick."""
-        return retry_delay(floor_s, self.period, retries)
+        return retry_delay(floor_s, self.period, stalled)
 
 
-def retry_delay(floor_s: float, usual_s: float, retries: int = 0) -> float:
-    """Delay before a retry, seconds: twice the usual tick ``usual_s``, doubled with every retry already
-    made, never below ``floor_s`` nor above 10 ``floor_s`` (so a lost message still costs little)."""
-    return min(max(floor_s, 2.0 * usual_s) * 2.0**retries, 10.0 * floor_s)
+def retry_delay(floor_s: float, usual_s: float, stalled: int = 0) -> float:
+    """Delay before a retry, seconds: twice the usual tick ``usual_s``, never below ``floor_s``, doubled
+    for each of the ``stalled`` retries in a row that recovered nothing, up to 10 ``floor_s``.
+
+    A retry that recovers something shows that messages are being lost, not merely late: the next one
+    comes as soon as the first (``stalled`` back to 0), so a lossy tick costs a few short delays. Retries
+    that bring nothing (a slow swarm, a peer that has not sent yet) back off, so a merely slow swarm is not
+    flooded; the cap keeps a lost message cheap even then."""
+    return min(max(floor_s, 2.0 * usual_s) * 2.0**stalled, 10.0 * floor_s)

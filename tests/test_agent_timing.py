@@ -35,9 +35,9 @@ def test_the_usual_tick_is_learnt_from_clean_ticks_only():
     assert period.retry_interval(0.1) == pytest.approx(0.4)
 
 
-def test_retries_wait_twice_the_usual_tick_doubling_up_to_ten_times_the_floor():
+def test_retries_wait_twice_the_usual_tick_doubling_per_fruitless_retry_up_to_ten_times_the_floor():
     assert retry_delay(0.1, 0.01) == pytest.approx(0.1)  # a fast swarm: the floor
     assert retry_delay(0.1, 0.2) == pytest.approx(0.4)
-    assert retry_delay(0.1, 0.2, retries=1) == pytest.approx(0.8)
-    assert retry_delay(0.1, 0.2, retries=5) == pytest.approx(1.0)  # the cap
+    assert retry_delay(0.1, 0.2, stalled=1) == pytest.approx(0.8)
+    assert retry_delay(0.1, 0.2, stalled=5) == pytest.approx(1.0)  # the cap
     assert retry_delay(0.1, 30.0) == pytest.approx(1.0)

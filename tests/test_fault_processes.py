@@ -33,8 +33,8 @@ N = 9
 DT = 0.1
 RETRANSMIT = ["--retransmit", "0.03"]
 FAST_RETRIES = ["--retransmit", "0.01"]
-"""For runs where most ticks lose something: such a tick needs a few rounds of retries, and with their
-backoff (doubling, capped at ten times the first) 180 lossy ticks took about 180 s at 30 ms, 55 s at 10."""
+"""For runs where most ticks lose something: such a tick needs a few rounds of retries, each at least the
+retransmit interval, so a short one keeps the test quick (the 20 % loss run: about 35 s at 10 ms)."""
 
 
 def settings(horizon: float) -> list[str]:

@@ -14,7 +14,8 @@ is reported to the others as an obstacle. A robot whose token comes back is live
 where its body stood, and its body is no longer an obstacle.
 
 Recovery (lockstep): while it waits for commands the world sends the state again, after each retry delay
-(``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off), to each live robot
+(``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off while re-sends bring
+no command), to each live robot
 whose command has not come; a robot that already answered sends its command again. A world that
 crashed is replaced by one that ``restore``s the recording it left and goes on from the next tick.
 
@@ -557,18 +558,22 @@ class WorldNode:
                 self.options.first_tick_deadline_s if self.tick == first else self.options.command_deadline_s
             )
             deadline = loop.time() + budget
-            retries = 0
+            resent, stalled, awaited = False, 0, int(self.members.live.sum())
             retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
             while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
                     self._resend_states(waiting)
                     self._tell_listeners()
-                    retries += 1  # back off: a slow tick must not turn into a storm of re-sends
-                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, retries)
+                    # Commands came since the last re-send (or the announcement): re-send again soon;
+                    # none: back off, so that a slow tick does not turn into a storm of re-sends.
+                    still = int(waiting.sum())
+                    stalled = 0 if still < awaited else stalled + 1
+                    resent, awaited = True, still
+                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, stalled)
                 await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
             self._integrate(zero_order_hold=False)
             self._progress()
-            if not retries:  # the usual tick, so that re-sends start when a tick is late, not merely slow
+            if not resent:  # the usual tick, so that re-sends start when a tick is late, not merely slow
                 self.usual_tick.learn(loop.time() - (deadline - budget))
 
     async def _realtime(self) -> None:
