@@ -105,7 +105,7 @@ class Harness:
     def start_robot(self, i: int, **options) -> RobotNode:
         faults = RobotFaults(tuple(robot_events(self.events, i)), self.seed)
         transport = self.transport(i, bool(faults.message))
-        agent = AgentOptions(i, mode=self.mode, retransmit_s=0.01, **options)
+        agent = AgentOptions(i, mode=self.mode, **{"retransmit_s": 0.01, **options})
         node = self.robots[i] = RobotNode(transport, KEYS, agent, faults)
         self.tasks[i] = asyncio.get_running_loop().create_task(self._run(node))
         return node
@@ -126,10 +126,11 @@ class Harness:
         finally:
             node.transport.close()
 
-    async def play(self, world: WorldNode | None = None):
+    async def play(self, world: WorldNode | None = None, options: dict[int, dict] | None = None):
+        """Run the world and every robot (``options``: a robot's ``AgentOptions`` changes, by id)."""
         world = world or self.world()
         for i in range(self.scenario.n_robots):
-            self.start_robot(i)
+            self.start_robot(i, **(options or {}).get(i, {}))
         try:
             result = await world.run()
         finally:
@@ -281,6 +282,19 @@ async def test_lost_states_poses_and_commands_are_recovered_and_the_run_is_uncha
         ("end", "1-drop", 50),
     ]
     assert [f["applied_here"] for f in result.faults] == [False, True, False, True]
+
+
+async def test_a_robot_the_world_asks_again_retries_at_once_and_misses_nothing():
+    """Robot 0 loses half the poses sent to it for 10 ticks, and its own retry delay (30 s) is longer
+    than its pose deadline: only the states the world sends again while it waits for robot 0's command
+    can make it ask for what it lost. It must ask each time, so the run stays the fault-free one."""
+    sc = scenario(horizon=3.0)
+    events = [event("drop", 1.0, 2.0, [0], DropSpec(p=0.5, streams=["pose"]))]
+    result = await Harness(sc, events).play(options={0: {"retransmit_s": 30.0}})
+    assert result.robot_counters[0]["fault.0-drop.pose.dropped"] > 5
+    assert result.robot_counters[0]["pose.sent"] > sc.steps  # it re-published while asking
+    assert not result.run.extras["deadline_miss"].any()
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
 
 
 @pytest.mark.parametrize(
