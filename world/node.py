@@ -15,9 +15,9 @@ where its body stood, and its body is no longer an obstacle.
 
 Recovery (lockstep): while it waits for commands the world sends the state again, after each retry delay
 (``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off while re-sends bring
-no command), to each live robot
-whose command has not come; a robot that already answered sends its command again. A world that
-crashed is replaced by one that ``restore``s the recording it left and goes on from the next tick.
+no command), to each live robot whose command has not come; a robot that already answered sends its
+command again, one still waiting for its neighbours asks for their poses at once. A world that crashed is
+replaced by one that ``restore``s the recording it left and goes on from the next tick.
 
 Faults (``WorldFaults``): the world switches the message faults aimed at it on its ``FaultyTransport`` by
 tick, and logs every fault of the schedule as it starts and ends in this process (``fault_log``, and the
