@@ -14,10 +14,11 @@ is reported to the others as an obstacle. A robot whose token comes back is live
 where its body stood, and its body is no longer an obstacle.
 
 Recovery (lockstep): while it waits for commands the world sends the state again, after each retry delay
-(``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off while re-sends bring
-no command), to each live robot whose command has not come; a robot that already answered sends its
-command again, one still waiting for its neighbours asks for their poses at once. A world that crashed is
-replaced by one that ``restore``s the recording it left and goes on from the next tick.
+(``config.retry_delay``: twice the usual tick, at least ``retransmit_s``, backing off once ``FREE_RESENDS``
+re-sends in a row brought no command), to each live robot whose command has not come; a robot that
+already answered sends its command again, one still waiting for its neighbours asks for their poses at
+once. A world that crashed is replaced by one that ``restore``s the recording it left and goes on from the
+next tick.
 
 Faults (``WorldFaults``): the world switches the message faults aimed at it on its ``FaultyTransport`` by
 tick, and logs every fault of the schedule as it starts and ends in this process (``fault_log``, and the
@@ -70,6 +71,13 @@ MEMBERSHIP_LOG = "membership"
 FAULT_LOG = "fault"
 """Reporter names of the log messages a world writes as JSON (one membership event, one fault event);
 a resumed world reads its predecessor's back from the recording."""
+
+FREE_RESENDS = 2
+"""Fruitless re-sends in a row (no command came after them) that the world still makes at the first retry
+delay before it backs off. Under loss a re-sent state, or the command it calls for, is lost in its turn
+now and then (at 20 % loss, about one round in three for a robot), so a fruitless round or two still
+mean "lost" more often than "slow"; a slow swarm gets two re-sends more per late tick, then the backoff.
+"""
 
 
 class JoinTimeoutError(TimeoutError):
@@ -565,11 +573,13 @@ class WorldNode:
                     self._resend_states(waiting)
                     self._tell_listeners()
                     # Commands came since the last re-send (or the announcement): re-send again soon;
-                    # none: back off, so that a slow tick does not turn into a storm of re-sends.
+                    # none, FREE_RESENDS times in a row: back off, so that a slow tick does not turn into a
+                    # storm of re-sends.
                     still = int(waiting.sum())
                     stalled = 0 if still < awaited else stalled + 1
                     resent, awaited = True, still
-                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, stalled)
+                    backoff = max(0, stalled - FREE_RESENDS)
+                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, backoff)
                 await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
             self._integrate(zero_order_hold=False)
             self._progress()
