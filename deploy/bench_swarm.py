@@ -349,9 +349,15 @@ def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> 
     return steady_cpu(series, *window, _steady_rate(stamps, warmup))
 
 
-def _services(steady: dict[str, float]) -> dict[str, float]:
-    """The steady CPU per tick, ms, of the world and (router topology; nan without) the router."""
-    return {f"{name}_cpu_ms_per_tick_steady": steady.get(name, float("nan")) for name in ("world", "router")}
+def _cpu_figures(
+    sampler: ProcessSampler, ticks: int, origin_s: float, stamps: list[float], warmup: int
+) -> dict[str, Any]:
+    """A run's ``agents`` figures (``_per_agent``) and the steady CPU per tick, ms, of the world and (router
+    topology; nan without) the router; ``stamps``: the ticks' start, seconds from ``origin_s``."""
+    steady = _steady(sampler.series, origin_s, stamps, warmup)
+    threads = _steady(sampler.thread_series, origin_s, stamps, warmup)
+    services = {f"{name}_cpu_ms_per_tick_steady": steady.get(name, math.nan) for name in ("world", "router")}
+    return {"agents": _per_agent(sampler, ticks, steady, threads), **services}
 
 
 def _per_agent(
@@ -437,13 +443,10 @@ def bench_raw(
         out = results.get(timeout=10)
     if "error" in out:
         raise RuntimeError(f"raw baseline: {out['error']}")
-    clock = (out["clock_origin_s"], out["tick_wall_s"], warmup)
-    steady = _steady(sampler.series, *clock)
     return {
         "ticks_per_s": _steady_rate(out["tick_wall_s"], warmup),
         "join_s": out["join_s"],
-        "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
-        **_services(steady),
+        **_cpu_figures(sampler, ticks, out["clock_origin_s"], out["tick_wall_s"], warmup),
         "message_bytes": sizes,
     }
 
@@ -473,15 +476,12 @@ def bench_lockstep(
     reports = [robot["pose.received"] for robot in network["robots"].values()]
     poses_heard = float(np.mean(reports)) * n / ticks if reports else float("nan")
     stamps = network["tick_wall_s"]
-    clock = (network["clock_origin_s"], stamps, warmup)
-    steady = _steady(sampler.series, *clock)
     return {
         "ticks_per_s": _steady_rate(stamps, warmup),
         "join_s": network["join_s"],
         "ready_s": network["join_s"] + (stamps[1] - stamps[0] if len(stamps) > 1 else float("nan")),
         "deadline_misses": network["deadline_misses"],
-        "agents": _per_agent(sampler, ticks, steady, _steady(sampler.thread_series, *clock)),
-        **_services(steady),
+        **_cpu_figures(sampler, ticks, network["clock_origin_s"], stamps, warmup),
         "messages_per_tick": {
             "sent": n + 1 + n + n,  # tick + states + poses + commands
             # tick to N, N states, the poses the robots heard (N (N-1) when all hear all), N commands
