@@ -9,15 +9,18 @@ for all N commands. The swarm's overhead is the ratio of the two rates.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import queue
 import struct
+import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +32,7 @@ from nsb_swarm.deploy.launch import (
     TOPOLOGY_CHOICES,
     Swarm,
     Timing,
+    interrupt,
     new_run_id,
     timing_for,
     topology_for,
@@ -323,13 +327,35 @@ def steady_cpu(
     return {name: (last[name] - first[name]) / ticks * 1e3 for name in last if name in first}
 
 
-def _watch(swarm: Swarm, world, sampler: ProcessSampler, timeout_s: float) -> None:
+def _watch(running: Callable[[float], bool], sampler: ProcessSampler, timeout_s: float) -> None:
+    """Sample until ``running(wait_s)`` (wait up to ``wait_s`` for the run to end; True while it goes on)
+    says the run is over."""
     deadline = time.monotonic() + timeout_s
-    while world.process.is_alive():
+    while True:
+        sampler.sample()
+        if not running(0.25):
+            return
         if time.monotonic() > deadline:
             raise TimeoutError(f"the run did not finish within {timeout_s} s")
-        sampler.sample()
-        world.process.join(0.25)
+
+
+def _child_running(child) -> Callable[[float], bool]:
+    def running(wait_s: float) -> bool:
+        child.process.join(wait_s)
+        return child.process.is_alive()
+
+    return running
+
+
+def _popen_running(process: subprocess.Popen) -> Callable[[float], bool]:
+    def running(wait_s: float) -> bool:
+        try:
+            process.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            return True
+        return False
+
+    return running
 
 
 def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
@@ -439,7 +465,7 @@ def bench_raw(
         for i in range(n):
             swarm.start_target(f"robot {i}", _raw_agent, (*net, i, n, sizes))
         sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
-        _watch(swarm, world, sampler, timeout_s=600 + mesh_timeout_s(n))
+        _watch(_child_running(world), sampler, timeout_s=600 + mesh_timeout_s(n))
         out = results.get(timeout=10)
     if "error" in out:
         raise RuntimeError(f"raw baseline: {out['error']}")
@@ -451,27 +477,47 @@ def bench_raw(
     }
 
 
+@contextlib.contextmanager
+def _launched(argv: list[str], out: Path, start_timeout_s: float = 120.0):
+    """Run the launcher ``argv`` (writing its run to ``out``); yield it and its children's pids (from its
+    ``launch.json``) once all are started. A launcher still running on the way out is interrupted like
+    Ctrl-C (it stops its swarm), then killed; one that failed raises with the end of its stderr."""
+    manifest = out / "launch.json"
+    with tempfile.TemporaryFile("w+") as stderr:
+        launcher = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=stderr)
+        try:
+            deadline = time.monotonic() + start_timeout_s
+            while not manifest.exists() and launcher.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            started = manifest.exists()
+            if started:
+                yield launcher, json.loads(manifest.read_text())["pids"]
+        finally:
+            interrupt(launcher, grace_s=60.0)
+        if launcher.returncode != 0 or not started:
+            stderr.seek(0)
+            raise RuntimeError(f"launch exited with code {launcher.returncode}: {stderr.read()[-2000:]}")
+
+
 def bench_lockstep(
     n: int, ticks: int, warmup: int, topology: str = "peer", settings=(), timing: Timing = DEFAULT_TIMING
 ) -> dict[str, Any]:
-    """The real swarm (launcher, world and robot processes) with ``n`` robots for ``ticks`` ticks."""
+    """The real swarm with ``n`` robots for ``ticks`` ticks, started as users start it: ``nsb-swarm launch``
+    in a process of its own, whose world and robot processes (forked from it) are measured."""
     from nsb_swarm.world.scenario import load_case
 
     overrides = {"robots.count": n, **dict(settings)}
-    scenario = load_case("a", overrides=overrides)
-    horizon = ticks * scenario.dt
+    horizon = ticks * load_case("a", overrides=overrides).dt
     sets = [f"--set=robots.count={n}", f"--set=run.horizon={horizon!r}"]
     sets += [f"--set={key}={json.dumps(value)}" for key, value in settings]
-    common = ["--lease", str(timing.lease_s), "--retransmit", str(timing.retransmit_s)]
-    with tempfile.TemporaryDirectory() as out, Swarm(topology=topology, extra=common) as swarm:
-        if topology == "router":
-            swarm.start_router()
-        world_args = ["--out", out, "--join-timeout", "120", "--deadline", str(timing.deadline_s)]
-        world = swarm.start_world(["--case", "a", *sets], world_args)
-        for i in range(n):
-            swarm.start_agent(i, ["--pose-deadline", str(timing.deadline_s)])
-        sampler = ProcessSampler({name: c.pid for name, c in swarm.children.items()})
-        _watch(swarm, world, sampler, timeout_s=900)
+    timing_flags = ["--lease", str(timing.lease_s), "--retransmit", str(timing.retransmit_s)]
+    timing_flags += ["--deadline", str(timing.deadline_s), "--pose-deadline", str(timing.deadline_s)]
+    with tempfile.TemporaryDirectory() as out:
+        argv = [sys.executable, "-m", "nsb_swarm.deploy.cli", "launch", "--case", "a", *sets, "--out", out]
+        argv += ["--topology", topology, "--join-timeout", "120", *timing_flags, "--quiet"]
+        with _launched(argv, Path(out)) as (launcher, pids):
+            sampler = ProcessSampler(pids)
+            _watch(_popen_running(launcher), sampler, timeout_s=900)
         network = json.loads((Path(out) / "world.json").read_text())
     reports = [robot["pose.received"] for robot in network["robots"].values()]
     poses_heard = float(np.mean(reports)) * n / ticks if reports else float("nan")

@@ -9,11 +9,13 @@ it keeps the launcher able to fork again (restarts) at any time.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import multiprocessing
 import os
 import signal
 import socket
+import subprocess
 import sys
 import time
 import traceback
@@ -81,6 +83,19 @@ def new_run_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
+def interrupt(process: subprocess.Popen, grace_s: float) -> None:
+    """Stop a launcher (or any ``nsb-swarm`` command) started as a subprocess, if it still runs: SIGINT, as
+    Ctrl-C would (a launcher then stops its swarm), and SIGKILL after ``grace_s`` seconds."""
+    if process.poll() is not None:
+        return
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
 def wait_for_port(port: int, timeout_s: float, host: str = "127.0.0.1") -> bool:
     """Whether something accepts TCP connections on ``host:port`` within ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
@@ -127,7 +142,9 @@ class Child:
 
 
 def preload() -> None:
-    """Import what every child needs, once, before forking."""
+    """Import what every child needs, once, before forking; then give the import's garbage back to the
+    operating system, so that no child inherits it (a forked child's resident memory starts with all of
+    its parent's)."""
     import numpy  # noqa: F401
     import zenoh  # noqa: F401
 
@@ -135,10 +152,12 @@ def preload() -> None:
     import nsb_swarm.deploy.cli  # noqa: F401
     import nsb_swarm.world.node  # noqa: F401
     import nsb_swarm.world.rundir  # noqa: F401
-    from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP
+    from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, release_free_memory
 
     if DEFAULT_EVENT_LOOP == "uvloop":
         import uvloop  # noqa: F401
+    gc.collect()
+    release_free_memory()
 
 
 class Swarm:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nsb_swarm.deploy.launch import interrupt
 from nsb_swarm.world.reference import simulate
 from nsb_swarm.world.scenario import load_case
 
@@ -44,13 +45,7 @@ def launched(argv: list[str]) -> Iterator[subprocess.Popen]:
     try:
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        interrupt(proc, grace_s=20.0)
         if proc.stdout:
             proc.stdout.close()
         if proc.stderr:

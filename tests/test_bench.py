@@ -113,6 +113,17 @@ def test_a_run_that_cannot_be_measured_is_reported_and_the_others_still_are(tmp_
     assert row["swarm"][0]["ticks_per_s"] > 0 and row["ratios"] == [None] and "ratio" not in row
 
 
+@pytest.mark.timeout(120)
+def test_a_launch_that_fails_is_reported_with_its_error_and_leaves_nothing_behind(tmp_path):
+    from nsb_swarm.deploy.bench_swarm import _launched
+
+    argv = [sys.executable, "-m", "nsb_swarm.deploy.cli", "launch", "--case", "a", "--set", "robots.count=0"]
+    failed = pytest.raises(RuntimeError, match=r"launch exited with code 2: .*robots\.count")
+    with failed, _launched([*argv, "--out", str(tmp_path), "--quiet"], tmp_path):
+        pytest.fail("a launch that failed must not be measured")
+    assert not (tmp_path / "launch.json").exists()
+
+
 def test_a_robot_process_cpu_is_split_by_thread_group():
     """The main thread, Python threads (named like the process) and threads with names of their own
     (as Zenoh's rx-0, tx-0 ...) are told apart; each spins here for a known share of CPU."""
