@@ -233,7 +233,7 @@ class ProcessSampler:
 
     Every sample's CPU times are kept with the time they were read (``series``), so that the steady part
     of a run can be told from its start-up (``steady_cpu``). With the memory, the robots' CPU times are
-    also read thread by thread, summed by ``THREAD_GROUPS`` (``thread_series``).
+    also read thread by thread, keyed by process, ``THREAD_GROUPS`` group and thread id (``thread_series``).
 
     Memory is read at most every ``MEMORY_PERIOD_S``: reading a process's unique memory parses its
     smaps, about 0.2 ms of CPU taken from the swarm being measured, per process and sample.
@@ -252,7 +252,7 @@ class ProcessSampler:
                 continue
         self.cpu: dict[str, float] = {}
         self.series: list[tuple[float, dict[str, float]]] = []
-        self.thread_series: list[tuple[float, dict[tuple[str, str], float]]] = []
+        self.thread_series: list[tuple[float, dict[tuple[str, str, int], float]]] = []
         self.rss: dict[str, int] = {}
         self.uss: dict[str, int] = {}
         self.memory_read = -math.inf
@@ -275,8 +275,8 @@ class ProcessSampler:
                     self.rss[name] = max(self.rss.get(name, 0), memory.rss)
                     self.uss[name] = max(self.uss.get(name, 0), memory.uss)
                 if memory_due and name.startswith("robot"):
-                    for group, cpu in thread_groups(proc).items():
-                        threads[(name, group)] = cpu
+                    for (group, tid), cpu in thread_times(proc).items():
+                        threads[(name, group, tid)] = cpu
             except psutil.Error:
                 continue
         self.series.append((now, dict(self.cpu)))
@@ -289,11 +289,11 @@ THREAD_GROUPS = ("main", "callbacks", "zenoh")
 Python threads (where Zenoh runs Python callbacks), and Zenoh's own (named rx-0, tx-0, net-0 ...)."""
 
 
-def thread_groups(proc) -> dict[str, float]:
-    """CPU seconds so far of a ``psutil.Process``'s threads by ``THREAD_GROUPS`` (Linux thread names;
-    elsewhere every thread but the main one counts as Zenoh's)."""
+def thread_times(proc) -> dict[tuple[str, int], float]:
+    """CPU seconds so far of each thread of a ``psutil.Process``, keyed by its group in ``THREAD_GROUPS``
+    (Linux thread names; elsewhere every thread but the main one counts as Zenoh's) and thread id."""
     python = _thread_name(proc.pid, proc.pid)
-    cpu = dict.fromkeys(THREAD_GROUPS, 0.0)
+    cpu = {}
     for thread in proc.threads():
         if thread.id == proc.pid:
             group = "main"
@@ -301,7 +301,7 @@ def thread_groups(proc) -> dict[str, float]:
             group = "callbacks"
         else:
             group = "zenoh"
-        cpu[group] += thread.user_time + thread.system_time
+        cpu[(group, thread.id)] = thread.user_time + thread.system_time
     return cpu
 
 
@@ -313,18 +313,27 @@ def _thread_name(pid: int, tid: int) -> str | None:
 
 
 def steady_cpu(
-    series: list[tuple[float, dict[Any, float]]], start_s: float, end_s: float, rate: float
+    series: list[tuple[float, dict[Any, float]]],
+    start_s: float,
+    end_s: float,
+    rate: float,
+    started_within: bool = False,
 ) -> dict[Any, float]:
-    """The CPU per tick, ms, of each key of ``series`` (a process, or a process and a thread group),
-    between the first and the last sample taken within [start_s, end_s] (``time.monotonic()`` seconds),
-    at ``rate`` ticks per second: the steady cost, without the start-up that the run's total CPU
-    includes. Empty with fewer than two such samples."""
+    """The CPU per tick, ms, of each key of ``series`` (a process, or a process's thread), between the
+    first and the last sample taken within [start_s, end_s] (``time.monotonic()`` seconds), at ``rate``
+    ticks per second: the steady cost, without the start-up that the run's total CPU includes. Empty
+    with fewer than two such samples.
+
+    A key missing from the first sample is left out, or with ``started_within`` (threads: one not listed
+    then started later) counted from zero. A key missing from the last (a thread that ended) is left
+    out: its CPU within the window is unknown."""
     inside = [(t, cpu) for t, cpu in series if start_s <= t <= end_s]
     if len(inside) < 2 or not rate > 0:
         return {}
     (t0, first), (t1, last) = inside[0], inside[-1]
     ticks = rate * (t1 - t0)
-    return {name: (last[name] - first[name]) / ticks * 1e3 for name in last if name in first}
+    kept = [name for name in last if started_within or name in first]
+    return {name: (last[name] - first.get(name, 0.0)) / ticks * 1e3 for name in kept}
 
 
 def _watch(running: Callable[[float], bool], sampler: ProcessSampler, timeout_s: float) -> None:
@@ -366,13 +375,15 @@ def _steady_rate(tick_wall_s: list[float], warmup: int) -> float:
     return (len(stamps) - 1 - warmup) / (stamps[-1] - stamps[warmup])
 
 
-def _steady(series: list, origin_s: float, stamps: list[float], warmup: int) -> dict[Any, float]:
+def _steady(
+    series: list, origin_s: float, stamps: list[float], warmup: int, started_within: bool = False
+) -> dict[Any, float]:
     """``steady_cpu`` of ``series`` from tick ``warmup`` to the last (``stamps``: seconds from
     ``origin_s``)."""
     if len(stamps) <= warmup + 1:
         return {}
     window = (origin_s + stamps[warmup], origin_s + stamps[-1])
-    return steady_cpu(series, *window, _steady_rate(stamps, warmup))
+    return steady_cpu(series, *window, _steady_rate(stamps, warmup), started_within)
 
 
 def _cpu_figures(
@@ -381,7 +392,9 @@ def _cpu_figures(
     """A run's ``agents`` figures (``_per_agent``) and the steady CPU per tick, ms, of the world and (router
     topology; nan without) the router; ``stamps``: the ticks' start, seconds from ``origin_s``."""
     steady = _steady(sampler.series, origin_s, stamps, warmup)
-    threads = _steady(sampler.thread_series, origin_s, stamps, warmup)
+    threads: dict[tuple[str, str], float] = {}
+    for (name, group, _), ms in _steady(sampler.thread_series, origin_s, stamps, warmup, True).items():
+        threads[(name, group)] = threads.get((name, group), 0.0) + ms
     services = {f"{name}_cpu_ms_per_tick_steady": steady.get(name, math.nan) for name in ("world", "router")}
     return {"agents": _per_agent(sampler, ticks, steady, threads), **services}
 

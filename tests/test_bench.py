@@ -76,6 +76,26 @@ def test_bench_swarm_runs_baseline_and_swarm_through_a_router(tmp_path):
     assert 0 < swarm["router_cpu_ms_per_tick_steady"] < 1e3
 
 
+def _by_group(times: dict[tuple[str, int], float]) -> dict[str, float]:
+    groups: dict[str, float] = {}
+    for (group, _), cpu in times.items():
+        groups[group] = groups.get(group, 0.0) + cpu
+    return groups
+
+
+def test_a_thread_started_within_the_window_counts_from_zero_and_one_that_ended_is_left_out():
+    from nsb_swarm.deploy.bench_swarm import steady_cpu
+
+    series = [
+        (0.0, {("robot 0", "main", 1): 1.0, ("robot 0", "callbacks", 7): 0.5}),
+        (1.0, {("robot 0", "main", 1): 1.1, ("robot 0", "callbacks", 8): 0.02}),  # 7 ended, 8 started
+    ]
+    got = steady_cpu(series, 0.0, 1.0, rate=10.0, started_within=True)
+    # summed by group before, 7's 0.5 s gone from the second sample made the callbacks' figure negative
+    assert got == pytest.approx({("robot 0", "main", 1): 0.1 / 10 * 1e3, ("robot 0", "callbacks", 8): 2.0})
+    assert ("robot 0", "callbacks", 8) not in steady_cpu(series, 0.0, 1.0, rate=10.0)
+
+
 def test_steady_cpu_is_taken_between_the_samples_inside_the_window():
     from nsb_swarm.deploy.bench_swarm import steady_cpu
 
@@ -133,7 +153,7 @@ def test_a_robot_process_cpu_is_split_by_thread_group():
 
     import psutil
 
-    from nsb_swarm.deploy.bench_swarm import thread_groups
+    from nsb_swarm.deploy.bench_swarm import thread_times
 
     spun = threading.Barrier(3)
     release = threading.Event()
@@ -150,18 +170,18 @@ def test_a_robot_process_cpu_is_split_by_thread_group():
         spun.wait()
         release.wait(10.0)  # alive while sampled: a thread that has ended is no longer listed
 
-    before = thread_groups(psutil.Process())
+    before = _by_group(thread_times(psutil.Process()))
     workers = [threading.Thread(target=worker, args=args) for args in ((0.2, None), (0.4, "rx-0"))]
     for thread in workers:
         thread.start()
     spin(0.3)
     spun.wait(10.0)
-    after = thread_groups(psutil.Process())
+    after = _by_group(thread_times(psutil.Process()))
     release.set()
     for thread in workers:
         thread.join()
-    used = {group: after[group] - before[group] for group in after}
-    assert used["main"] == pytest.approx(0.3, abs=0.05)
+    used = {group: after[group] - before.get(group, 0.0) for group in after}
+    assert used["main"] == pytest.approx(0.3, abs=0.05)  # threads new since ``before`` count from zero
     assert used["callbacks"] == pytest.approx(0.2, abs=0.05)
     assert used["zenoh"] == pytest.approx(0.4, abs=0.05)
 
@@ -172,5 +192,5 @@ def test_without_thread_names_every_other_thread_counts_as_zenoh(monkeypatch):
     from nsb_swarm.deploy import bench_swarm
 
     monkeypatch.setattr(bench_swarm, "_thread_name", lambda pid, tid: None)  # no /proc here
-    groups = bench_swarm.thread_groups(psutil.Process())
-    assert groups["main"] > 0 and groups["callbacks"] == 0.0
+    groups = _by_group(bench_swarm.thread_times(psutil.Process()))
+    assert groups["main"] > 0 and "callbacks" not in groups
