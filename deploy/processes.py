@@ -291,12 +291,14 @@ def write_world_result(result, out_dir: Path) -> dict:
     from nsb_swarm.world.rundir import write_run
 
     metrics = write_run(result.run, out_dir)
+    misses, miss_ticks = _deadline_misses(result.run)
     network = {
         "wall_s": result.wall_s,
         "join_s": result.join_s,
         "ticks": result.run.steps,
         "ticks_per_s": result.ticks_per_s,
-        "deadline_misses": int(result.run.extras["deadline_miss"].sum()) if result.run.steps else 0,
+        "deadline_misses": misses,
+        "deadline_miss_ticks": miss_ticks,
         "membership": result.membership,
         "faults": result.faults,
         "fault_counters": result.fault_counters,
@@ -310,6 +312,14 @@ def write_world_result(result, out_dir: Path) -> dict:
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
     return metrics
+
+
+def _deadline_misses(run) -> tuple[int, int]:
+    """The robot-ticks whose command missed the world's deadline, and the ticks that had at least one."""
+    if not run.steps:
+        return 0, 0
+    missed = run.extras["deadline_miss"]
+    return int(missed.sum()), int(missed.any(axis=1).sum())
 
 
 def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:

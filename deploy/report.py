@@ -357,6 +357,7 @@ def data(got: RunData, steps: int, alive: Sequence[int]) -> dict[str, Any]:
         "steps_in_run_directory": recorded,
         "survivors_without_counters": missing,
         "deadline_misses": got.world.get("deadline_misses"),
+        "deadline_miss_ticks": got.world.get("deadline_miss_ticks"),
         "streams": stream_totals(got.world),
     }
 
@@ -454,6 +455,7 @@ def _run_summary(got: RunData) -> dict[str, Any]:
         "ticks": None if got.run is None else got.run.steps,
         "ticks_per_s": got.world.get("ticks_per_s"),
         "deadline_misses": got.world.get("deadline_misses"),
+        "deadline_miss_ticks": got.world.get("deadline_miss_ticks"),
         "stop_reason": got.world.get("stop_reason"),
     }
 

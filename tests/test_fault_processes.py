@@ -97,6 +97,7 @@ def test_under_20_percent_loss_case_a_converges_without_collision(tmp_path):
     run = read_run(tmp_path)
     misses = int(run.extras["deadline_miss"].sum())
     assert world["deadline_misses"] == misses  # counted where they happen, not hidden
+    assert world["deadline_miss_ticks"] == int(run.extras["deadline_miss"].any(axis=1).sum()) <= misses
     assert world["fault_counters"]["fault.1-drop.command.dropped"] > 0
     assert world["states_resent"] > 0
     for counters in robots(tmp_path).values():
