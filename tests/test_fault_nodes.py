@@ -503,6 +503,26 @@ async def test_a_robot_that_restarts_rejoins_where_its_body_stood(tmp_path):
     assert np.array_equal(sets[1].centres[-1], run.positions[down, victim])
 
 
+async def test_a_world_whose_robots_have_all_gone_still_hears_a_stop():
+    """With nobody to wait for, a lockstep tick never awaits: the world must still give the event loop a
+    turn each tick, or a signal (here its handler's call, scheduled as a signal's is) waits for the end."""
+    harness = Harness(scenario(horizon=60.0))
+    gone, asked = 10, 12
+
+    def nemesis(tick: int, t: float) -> None:
+        if tick == gone:
+            for i in list(harness.robots):
+                harness.kill_robot(i)
+        elif tick == asked:
+            asyncio.get_running_loop().call_soon(world.request_stop, "SIGTERM")
+
+    world = harness.world(tick_listeners=[nemesis])
+    result = await harness.play(world)
+    assert result.stop_reason == "SIGTERM"
+    assert asked <= result.run.steps <= asked + 2  # not the horizon's 600
+    assert not result.run.extras["live"][gone + 1 :].any()
+
+
 class Crashable(TransportWrapper):
     """A transport that can die on the spot: its tokens vanish and everything it sends goes nowhere."""
 

@@ -384,6 +384,16 @@ class WorldNode:
         """Wait (at most ``timeout`` s) for an event other than a command, or for ``commands`` commands,
         and fold in everything queued."""
         await self.events.wait(max(timeout, 0.0), commands)
+        self._fold_in()
+
+    async def _pass(self) -> None:
+        """Give the event loop one turn and fold in everything queued, without waiting: a lockstep tick
+        with no robot to wait for never awaits, and a world whose robots have all gone would otherwise
+        run to its horizon deaf to signals and to robots coming back."""
+        await asyncio.sleep(0)
+        self._fold_in()
+
+    def _fold_in(self) -> None:
         for item in self.events.drain():
             self._handle(item)
 
@@ -568,6 +578,8 @@ class WorldNode:
             deadline = loop.time() + budget
             resent, stalled, awaited = False, 0, int(self.members.live.sum())
             retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
+            if not self._waiting_for().any():
+                await self._pass()  # no robot to wait for: still let signals and membership in
             while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
                     self._resend_states(waiting)
