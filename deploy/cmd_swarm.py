@@ -4,6 +4,9 @@ on loopback, supervised)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -443,6 +446,10 @@ def _supervise(swarm, world) -> int:
             world.process.join(0.2)
     except KeyboardInterrupt:
         print("\nlauncher: interrupted, stopping the swarm", file=sys.stderr)
+        # Ctrl-C in a terminal reaches every process of the group, a SIGINT sent to the launcher alone
+        # only the launcher: pass it on, so that the world writes the run so far and stops the robots.
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(world.pid, signal.SIGINT)
         world.process.join(30.0)
     swarm.report_deaths()
     robots = [c for c in swarm.children.values() if c.name.startswith("robot")]

@@ -9,6 +9,7 @@ it keeps the launcher able to fork again (restarts) at any time.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import json
 import multiprocessing
@@ -106,6 +107,27 @@ def wait_for_port(port: int, timeout_s: float, host: str = "127.0.0.1") -> bool:
     return False
 
 
+PR_SET_PDEATHSIG = 1
+"""Linux ``prctl`` option: the signal a process gets when its parent ends."""
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Have the kernel send this process SIGTERM when its parent (``parent_pid``) ends, on Linux: a
+    launcher killed outright (SIGKILL, the OOM killer) then takes its swarm with it, every process
+    ending as on any SIGTERM (the world writes the run so far, every session is closed). Elsewhere the
+    children of such a launcher run on until their world stops them."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):  # the process's own symbols, libc's among them
+            ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent_pid:  # it ended before the request was made
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _orphan_free(parent_pid: int, target, args: tuple) -> None:
+    die_with_parent(parent_pid)
+    target(*args)
+
+
 def _child(argv: list[str]) -> None:
     """Body of a forked child: the CLI with ``argv``, exiting with its code."""
     from nsb_swarm.deploy.cli import main
@@ -198,8 +220,10 @@ class Swarm:
         return self.start_target(name, _child, (argv,), argv)
 
     def start_target(self, name: str, target, args: tuple, argv: list[str] | None = None) -> Child:
-        """Fork a child running ``target(*args)`` (which should end with ``os._exit``)."""
-        process = _FORK.Process(target=target, args=args, name=name, daemon=False)
+        """Fork a child running ``target(*args)`` (which should end with ``os._exit``); the child ends
+        with this process (``die_with_parent``)."""
+        launcher = os.getpid()
+        process = _FORK.Process(target=_orphan_free, args=(launcher, target, args), name=name, daemon=False)
         process.start()
         child = Child(name, argv or [], process)
         self.children[name] = child

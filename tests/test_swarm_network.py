@@ -100,6 +100,37 @@ def test_sigkilled_robot_is_noticed_within_a_second_and_the_rest_converge(tmp_pa
     )
 
 
+@pytest.mark.timeout(120)
+def test_a_sigint_to_the_launcher_alone_stops_the_swarm_and_writes_the_run_so_far(tmp_path):
+    """As Ctrl-C in a terminal (which reaches every process of the group) or a tool signalling the
+    launcher's pid alone: the world must hear of it too, not run on until the launcher gives up on it."""
+    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:  # a 200 s horizon: far from its end
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGINT)
+        code, err = finish(proc, 20)
+    assert code == 0, err
+    world = world_json(tmp_path)
+    assert world["stop_reason"] == "SIGINT" and 0 < world["ticks"] < 2000
+    assert len(trajectory(tmp_path)["positions"]) == world["ticks"] + 1
+    assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+
+
+@pytest.mark.timeout(120)
+def test_a_launcher_killed_outright_takes_its_swarm_with_it(tmp_path):
+    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 15.0
+        while [pid for pid in manifest["pids"].values() if alive(pid)] and time.monotonic() < deadline:
+            time.sleep(0.1)
+    assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+    world = world_json(tmp_path)  # each child ended as on SIGTERM: the world wrote the run so far
+    assert world["stop_reason"] == "SIGTERM" and 0 < world["ticks"] < 2000
+
+
 @pytest.mark.timeout(240)
 def test_sigstopped_robot_is_noticed_within_its_lease(tmp_path):
     lease = 1.0
