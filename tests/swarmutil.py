@@ -39,9 +39,12 @@ def launch_argv(out: Path, case: str, settings: Sequence[str] = (), extra: Seque
 
 
 @contextlib.contextmanager
-def launched(argv: list[str]) -> Iterator[subprocess.Popen]:
-    """Run the launcher; on the way out (however the test ends) interrupt it, then kill what is left."""
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def launched(argv: list[str], new_session: bool = False) -> Iterator[subprocess.Popen]:
+    """Run the launcher (``new_session``: as the leader of a process group of its own, as a shell runs a
+    job); on the way out (however the test ends) interrupt it, then kill what is left."""
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=new_session
+    )
     try:
         yield proc
     finally:

@@ -101,13 +101,17 @@ def test_sigkilled_robot_is_noticed_within_a_second_and_the_rest_converge(tmp_pa
 
 
 @pytest.mark.timeout(120)
-def test_a_sigint_to_the_launcher_alone_stops_the_swarm_and_writes_the_run_so_far(tmp_path):
-    """As Ctrl-C in a terminal (which reaches every process of the group) or a tool signalling the
-    launcher's pid alone: the world must hear of it too, not run on until the launcher gives up on it."""
-    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:  # a 200 s horizon: far from its end
+@pytest.mark.parametrize("to_group", [False, True], ids=["launcher-alone", "process-group"])
+def test_a_sigint_stops_the_swarm_and_writes_the_run_so_far(tmp_path, to_group):
+    """Ctrl-C in a terminal reaches every process of the group; a tool may signal the launcher's pid
+    alone, and then the world must hear of it too, not run on until the launcher gives up on it."""
+    with launched(launch_argv(tmp_path, "a", SMALL), new_session=to_group) as proc:  # 200 s horizon
         manifest = wait_for_manifest(tmp_path, proc)
         time.sleep(3.0)
-        proc.send_signal(signal.SIGINT)
+        if to_group:
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT)
         code, err = finish(proc, 20)
     assert code == 0, err
     world = world_json(tmp_path)
