@@ -222,8 +222,8 @@ class Swarm:
     def start_target(self, name: str, target, args: tuple, argv: list[str] | None = None) -> Child:
         """Fork a child running ``target(*args)`` (which should end with ``os._exit``); the child ends
         with this process (``die_with_parent``)."""
-        launcher = os.getpid()
-        process = _FORK.Process(target=_orphan_free, args=(launcher, target, args), name=name, daemon=False)
+        parent = os.getpid()
+        process = _FORK.Process(target=_orphan_free, args=(parent, target, args), name=name, daemon=False)
         process.start()
         child = Child(name, argv or [], process)
         self.children[name] = child

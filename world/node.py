@@ -578,9 +578,11 @@ class WorldNode:
             deadline = loop.time() + budget
             resent, stalled, awaited = False, 0, int(self.members.live.sum())
             retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
-            if not self._waiting_for().any():
+            waiting = self._waiting_for()
+            if not waiting.any():
                 await self._pass()  # no robot to wait for: still let signals and membership in
-            while (waiting := self._waiting_for()).any() and loop.time() < deadline and not self.stop_reason:
+                waiting = self._waiting_for()
+            while waiting.any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
                     self._resend_states(waiting)
                     self._tell_listeners()
@@ -593,6 +595,7 @@ class WorldNode:
                     backoff = max(0, stalled - FREE_RESENDS)
                     retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, backoff)
                 await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
+                waiting = self._waiting_for()
             self._integrate(zero_order_hold=False)
             self._progress()
             if not resent:  # the usual tick, so that re-sends start when a tick is late, not merely slow
