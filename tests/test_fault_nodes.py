@@ -523,6 +523,38 @@ async def test_a_world_whose_robots_have_all_gone_still_hears_a_stop():
     assert not result.run.extras["live"][gone + 1 :].any()
 
 
+async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_restarted_robot_rejoins():
+    """Ticks with nobody to wait for last as long as the usual tick (they took no time at all before, so
+    the run raced to its horizon), and a robot started again meanwhile takes part again."""
+    harness = Harness(scenario(horizon=60.0))
+    gone, back, asked = 10, 20, 40
+    started: dict[int, float] = {}
+
+    def nemesis(tick: int, t: float) -> None:
+        loop = asyncio.get_running_loop()
+        started.setdefault(tick, loop.time())
+        if tick == gone:
+            for i in list(harness.robots):
+                harness.kill_robot(i)
+        elif tick == back and 0 not in harness.robots:
+            harness.start_robot(0)
+        elif tick == asked:
+            loop.call_soon(world.request_stop, "SIGTERM")
+
+    world = harness.world(tick_listeners=[nemesis])
+    result = await harness.play(world)
+    assert result.stop_reason == "SIGTERM"
+    live = result.run.extras["live"]
+    idle = [k for k in range(gone + 1, back) if not live[k].any()]
+    assert len(idle) >= back - gone - 2
+    usual = world.usual_tick.period
+    assert usual > 0.0
+    for k in idle:
+        assert started[k + 1] - started[k] >= 0.99 * usual, f"tick {k} took no time"
+    rejoined = np.flatnonzero(live[:, 0] & ~result.run.extras["deadline_miss"][:, 0])
+    assert rejoined.size and rejoined.max() > back, "robot 0, started again, never commanded again"
+
+
 class Crashable(TransportWrapper):
     """A transport that can die on the spot: its tokens vanish and everything it sends goes nowhere."""
 

@@ -386,12 +386,15 @@ class WorldNode:
         await self.events.wait(max(timeout, 0.0), commands)
         self._fold_in()
 
-    async def _pass(self) -> None:
-        """Give the event loop one turn and fold in everything queued, without waiting: a lockstep tick
-        with no robot to wait for never awaits, and a world whose robots have all gone would otherwise
-        run to its horizon deaf to signals and to robots coming back."""
+    async def _keep_pace(self, until: float) -> None:
+        """A lockstep tick with no robot to wait for (all gone) lasts until loop time ``until``, hearing
+        signals and robots coming back meanwhile: without it such a tick would never await, and the world
+        would run to its horizon in moments, deaf, with no time left for restarted robots to rejoin."""
+        loop = asyncio.get_running_loop()
         await asyncio.sleep(0)
         self._fold_in()
+        while loop.time() < until and not self.stop_reason:
+            await self._pump(until - loop.time(), commands=sys.maxsize)
 
     def _fold_in(self) -> None:
         for item in self.events.drain():
@@ -579,8 +582,8 @@ class WorldNode:
             resent, stalled, awaited = False, 0, int(self.members.live.sum())
             retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
             waiting = self._waiting_for()
-            if not waiting.any():
-                await self._pass()  # no robot to wait for: still let signals and membership in
+            if not waiting.any():  # the robots have all gone: go on at the pace of the usual tick
+                await self._keep_pace(deadline - budget + self.usual_tick.period)
                 waiting = self._waiting_for()
             while waiting.any() and loop.time() < deadline and not self.stop_reason:
                 if loop.time() >= retry:
@@ -598,7 +601,7 @@ class WorldNode:
                 waiting = self._waiting_for()
             self._integrate(zero_order_hold=False)
             self._progress()
-            if not resent:  # the usual tick, so that re-sends start when a tick is late, not merely slow
+            if not resent and awaited:  # the usual tick, so that re-sends start when a tick is late
                 self.usual_tick.learn(loop.time() - (deadline - budget))
 
     async def _realtime(self) -> None:
