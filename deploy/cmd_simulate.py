@@ -9,27 +9,26 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_from_args
+from nsb_swarm.world.progress import StatusLine
 
 
 class ProgressLine:
-    """A one-line progress display on a stream (stderr), redrawn at most every ``interval`` seconds."""
+    """Progress of a batch of work on a ``StatusLine`` (stderr): redrawn at most every ``interval``
+    seconds on a terminal, a line every few seconds in a log."""
 
     def __init__(self, label: str, stream: TextIO | None = None, interval: float = 0.25) -> None:
-        self.label, self.stream, self.interval = label, stream or sys.stderr, interval
+        self.label = label
+        self.status = StatusLine(stream, refresh_s=interval)
         self.start = time.perf_counter()
-        self._drawn = -float("inf")
 
     def __call__(self, done: int, total: int) -> None:
         """Report ``done`` of ``total`` units of work."""
-        now = time.perf_counter()
-        if now - self._drawn < self.interval and done < total:
-            return
-        self._drawn = now
-        end = "\n" if done >= total else ""
-        self.stream.write(
-            f"\r{self.label}: {done}/{total} ({100 * done // total} %), {now - self.start:.1f} s{end}"
-        )
-        self.stream.flush()
+        final = done >= total
+        if self.status.due(final):
+            elapsed = time.perf_counter() - self.start
+            self.status.show(
+                f"{self.label}: {done}/{total} ({100 * done // total} %), {elapsed:.1f} s", final
+            )
 
 
 def add_parsers(subparsers: Any) -> None:

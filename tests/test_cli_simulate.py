@@ -129,11 +129,26 @@ def test_reproduce_refuses_zero_seeds(tmp_path):
     assert result.returncode == 2 and "--seeds and --jobs must be at least 1" in result.stderr
 
 
-def test_progress_line_is_throttled_and_ends_the_line():
-    stream = io.StringIO()
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_line_is_throttled_and_ends_the_line_on_a_terminal():
+    stream = Terminal()
     progress = ProgressLine("work", stream, interval=3600.0)
     for done in range(1, 6):
         progress(done, 5)
     text = stream.getvalue()
     assert text.count("\r") == 2 and "work: 1/5 (20 %)" in text and "work: 5/5 (100 %)" in text
-    assert "2/5" not in text and text.endswith(" s\n")
+    assert "2/5" not in text and text.endswith(" s\n") and text.count("\n") == 1
+
+
+def test_progress_written_to_a_file_or_pipe_is_whole_lines():
+    stream = io.StringIO()  # not a terminal: a log gets one line per report, never a carriage return
+    progress = ProgressLine("work", stream, interval=0.0)
+    for done in range(1, 6):
+        progress(done, 5)
+    lines = stream.getvalue().splitlines()
+    assert "\r" not in stream.getvalue() and len(lines) == 2  # the first, then the final: 5 s apart
+    assert lines[0].startswith("work: 1/5 (20 %)") and lines[1].startswith("work: 5/5 (100 %)")

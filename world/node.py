@@ -57,6 +57,7 @@ from nsb_swarm.protocol.messages import (
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, Transport
+from nsb_swarm.world.progress import StatusLine
 from nsb_swarm.world.run import MONITOR_FIELDS, Run, RunBuilder
 from nsb_swarm.world.scenario import Scenario, interaction_reach, sensed_obstacles
 
@@ -258,6 +259,7 @@ class WorldNode:
         self.resumed_from: int | None = None
         self.misses = 0
         self.usual_tick = UsualTick()
+        self.status = StatusLine(refresh_s=0.5)
         self.tick_started: list[float] = []
         self.bodies: dict[int, np.ndarray] = {}
         self.stop_reason = ""
@@ -643,22 +645,18 @@ class WorldNode:
             sink.log(self.tick * self.scenario.dt, text, level=level, name=name)
 
     def _progress(self, final: bool = False) -> None:
-        if not self.options.progress:
+        if not self.options.progress or not self.status.due(final):
             return
-        now = time.monotonic()
-        if not final and now - getattr(self, "_last_progress", 0.0) < 0.5:
-            return
-        self._last_progress = now
         positions = self.builder.positions
         arrived = int(
             (np.linalg.norm(positions - self.scenario.goal, axis=1) <= self.scenario.goal_radius).sum()
         )
-        line = (
-            f"\rtick {self.tick}/{self.scenario.steps}  t={self.tick * self.scenario.dt:7.2f} s  "
+        text = (
+            f"tick {self.tick}/{self.scenario.steps}  t={self.tick * self.scenario.dt:7.2f} s  "
             f"live {int(self.members.live.sum())}/{self.n}  arrived {arrived}/{self.n}  "
             f"deadline misses {self.misses}"
         )
-        print(line, end="\n" if final else "", file=sys.stderr, flush=True)
+        self.status.show(text, final)
 
 
 TELEMETRY_GRACE_S = 1.0
