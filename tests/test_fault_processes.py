@@ -21,6 +21,7 @@ from swarmutil import (
     write_faults,
 )
 
+from nsb_swarm.deploy.processes import age_summary
 from nsb_swarm.world.metrics import step_series
 from nsb_swarm.world.recording import read_recording
 from nsb_swarm.world.reference import per_robot_output, simulate
@@ -357,6 +358,9 @@ def test_realtime_under_loss_holds_the_last_command_and_records_the_ages(tmp_pat
     extras = run.extras
     assert np.nanmax(extras["command_age"][10:]) >= 1  # a lost state: the previous command held
     assert np.nanmax(extras["data_age"][10:]) > 0
+    staleness = world_json(tmp_path)["staleness"]
+    assert staleness["command_age_ticks"] == pytest.approx(age_summary(extras["command_age"]))
+    assert staleness["data_age_ticks"]["max"] == np.nanmax(extras["data_age"])
     assert not np.array_equal(run.positions, reference_positions("a", overrides(8.0)))
 
 
