@@ -653,6 +653,35 @@ async def test_realtime_under_loss_holds_the_last_command_and_records_the_ages()
     assert np.all(np.isfinite(extras["command_age"][5:]))
 
 
+class FirstStatesLost(TransportWrapper):
+    """A world's transport that loses the first state it sends each robot, as links still forming do."""
+
+    def __init__(self, inner) -> None:
+        super().__init__(inner)
+        self.lost: set[str] = set()
+
+    def put(self, key, payload, stream):
+        if stream == "state" and key not in self.lost:
+            self.lost.add(key)
+            return
+        self.inner.put(key, payload, stream)
+
+
+async def test_a_realtime_clock_starts_once_every_robot_has_answered_the_first_tick():
+    """The first tick is played as in lockstep: the states lost at the start are sent again and every
+    robot's command is applied; the old world's clock ran on and counted every robot as missing."""
+    sc = scenario(horizon=2.0)
+    harness = Harness(sc, mode="realtime")
+    options = WorldOptions(retransmit_s=0.01, realtime_factor=10.0, stop_timeout_s=2.0)
+    world = harness.world(options, transport=FirstStatesLost(harness.transport(None, False)))
+    result = await harness.play(world)
+    extras = result.run.extras
+    assert result.run.steps == sc.steps and world.states_resent >= ROBOTS
+    assert not extras["deadline_miss"][0].any()
+    assert np.all(extras["command_age"][0] == 0)
+    assert np.all(extras["data_age"][0] == 0)  # in ticks, as at every other tick
+
+
 # --- the process shells' helpers ---------------------------------------------------------------------
 
 

@@ -7,7 +7,8 @@ as the reference simulator.
 
 Lockstep: tick k is integrated once every live robot's command has come, or at the deadline; a robot whose
 command misses it holds still for the step and the miss is counted. Realtime: the world integrates at a
-fixed wall-clock rate with the latest command of each robot (zero-order hold) and records the command's age.
+fixed wall-clock rate with the latest command of each robot (zero-order hold) and records the command's age;
+its clock starts once the first tick it plays has been played as in lockstep (the swarm is ready).
 
 Membership is liveliness: a robot whose token goes is no longer live; its body stays where it stopped and
 is reported to the others as an obstacle. A robot whose token comes back is live again from the next tick,
@@ -534,8 +535,8 @@ class WorldNode:
         command_age = np.full(n, np.nan)
         heard = np.zeros(n, dtype=np.int64)
         applied = np.zeros(n, dtype=bool)
-        # Realtime commands give their data's age in simulated seconds; the record keeps ticks.
-        age_unit = self.scenario.dt if zero_order_hold else 1.0
+        # Realtime robots give their data's age in simulated seconds; the record keeps ticks.
+        age_unit = self.scenario.dt if self.options.mode == "realtime" else 1.0
         for i, c in self.commands.items():
             if not self.members.live[i] or (c.tick != self.tick and not zero_order_hold):
                 continue
@@ -573,40 +574,48 @@ class WorldNode:
             sink.write_tick(self.tick, t, positions, u, active, monitor, live=live, extras=extras, **geometry)
 
     async def _lockstep(self) -> None:
-        loop = asyncio.get_running_loop()
         first = self.tick
         while self.tick < self.scenario.steps and not self.stop_reason:
-            self._announce()
-            budget = (
-                self.options.first_tick_deadline_s if self.tick == first else self.options.command_deadline_s
-            )
-            deadline = loop.time() + budget
-            resent, stalled, awaited = False, 0, int(self.members.live.sum())
-            retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
+            await self._barrier_tick(first=self.tick == first)
+
+    async def _barrier_tick(self, first: bool) -> None:
+        """Play one tick behind a barrier: announce it, wait until every live robot's command has come
+        (sending the state again to those whose command has not) or the deadline passes, and integrate.
+        ``first``: the first tick this world plays, whose deadline is ``first_tick_deadline_s``."""
+        loop = asyncio.get_running_loop()
+        self._announce()
+        budget = self.options.first_tick_deadline_s if first else self.options.command_deadline_s
+        deadline = loop.time() + budget
+        resent, stalled, awaited = False, 0, int(self.members.live.sum())
+        retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
+        waiting = self._waiting_for()
+        if not waiting.any():  # the robots have all gone: go on at the pace of the usual tick
+            await self._keep_pace(deadline - budget + self.usual_tick.period)
             waiting = self._waiting_for()
-            if not waiting.any():  # the robots have all gone: go on at the pace of the usual tick
-                await self._keep_pace(deadline - budget + self.usual_tick.period)
-                waiting = self._waiting_for()
-            while waiting.any() and loop.time() < deadline and not self.stop_reason:
-                if loop.time() >= retry:
-                    self._resend_states(waiting)
-                    self._tell_listeners()
-                    # Commands came since the last re-send (or the announcement): re-send again soon;
-                    # none, FREE_RESENDS times in a row: back off, so that a slow tick does not turn into a
-                    # storm of re-sends.
-                    still = int(waiting.sum())
-                    stalled = 0 if still < awaited else stalled + 1
-                    resent, awaited = True, still
-                    backoff = max(0, stalled - FREE_RESENDS)
-                    retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, backoff)
-                await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
-                waiting = self._waiting_for()
-            self._integrate(zero_order_hold=False)
-            self._progress()
-            if not resent and awaited:  # the usual tick, so that re-sends start when a tick is late
-                self.usual_tick.learn(loop.time() - (deadline - budget))
+        while waiting.any() and loop.time() < deadline and not self.stop_reason:
+            if loop.time() >= retry:
+                self._resend_states(waiting)
+                self._tell_listeners()
+                # Commands came since the last re-send (or the announcement): re-send again soon; none,
+                # FREE_RESENDS times in a row: back off, so that a slow tick does not turn into a storm of
+                # re-sends.
+                still = int(waiting.sum())
+                stalled = 0 if still < awaited else stalled + 1
+                resent, awaited = True, still
+                backoff = max(0, stalled - FREE_RESENDS)
+                retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, backoff)
+            await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
+            waiting = self._waiting_for()
+        self._integrate(zero_order_hold=False)
+        self._progress()
+        if not resent and awaited:  # the usual tick, so that re-sends start when a tick is late
+            self.usual_tick.learn(loop.time() - (deadline - budget))
 
     async def _realtime(self) -> None:
+        if self.tick < self.scenario.steps and not self.stop_reason:
+            # The clock starts once the swarm is ready: the first tick waits for every robot as in
+            # lockstep, so that the links still forming are not counted as missed commands.
+            await self._barrier_tick(first=True)
         loop = asyncio.get_running_loop()
         period = self.scenario.dt / self.options.realtime_factor
         next_tick = loop.time()
