@@ -682,6 +682,17 @@ async def test_a_realtime_clock_starts_once_every_robot_has_answered_the_first_t
     assert np.all(extras["data_age"][0] == 0)  # in ticks, as at every other tick
 
 
+async def test_realtime_progress_says_how_late_the_commands_are_and_lockstep_progress_does_not(capsys):
+    for mode in ("realtime", "lockstep"):
+        sc = scenario(horizon=1.0)
+        harness = Harness(sc, mode=mode)
+        options = WorldOptions(realtime_factor=10.0, stop_timeout_s=2.0, progress=True)
+        await harness.play(harness.world(options))
+        last = capsys.readouterr().err.splitlines()[-1]  # a log, not a terminal: whole lines
+        assert last.startswith(f"tick {sc.steps}/{sc.steps}") and f"live {ROBOTS}/{ROBOTS}" in last
+        assert ("ticks late" in last) == (mode == "realtime"), last
+
+
 # --- the process shells' helpers ---------------------------------------------------------------------
 
 

@@ -259,6 +259,7 @@ class WorldNode:
         self.tick = 0
         self.resumed_from: int | None = None
         self.misses = 0
+        self.lag = 0
         self.usual_tick = UsualTick()
         self.status = StatusLine(refresh_s=0.5)
         self.tick_started: list[float] = []
@@ -549,6 +550,7 @@ class WorldNode:
             monitor["sigma_o"][i] = np.nan if c.sigma_o is None else c.sigma_o
         live = self.members.live.copy()
         self.misses += int((live & ~applied).sum())
+        self.lag = int(np.nanmax(command_age)) if applied.any() else 0
         extras = {
             "live": live,
             "deadline_miss": live & ~applied,
@@ -665,6 +667,8 @@ class WorldNode:
             f"live {int(self.members.live.sum())}/{self.n}  arrived {arrived}/{self.n}  "
             f"deadline misses {self.misses}"
         )
+        if self.options.mode == "realtime":  # how far the robots are behind the clock
+            text += f"  commands up to {self.lag} ticks late"
         self.status.show(text, final)
 
 
