@@ -358,6 +358,7 @@ def test_realtime_under_loss_holds_the_last_command_and_records_the_ages(tmp_pat
     extras = run.extras
     assert np.nanmax(extras["command_age"][10:]) >= 1  # a lost state: the previous command held
     assert np.nanmax(extras["data_age"][10:]) > 0
+    assert not extras["deadline_miss"][0].any()  # the clock started once every robot had answered
     staleness = world_json(tmp_path)["staleness"]
     assert staleness["command_age_ticks"] == pytest.approx(age_summary(extras["command_age"]))
     assert staleness["data_age_ticks"]["max"] == np.nanmax(extras["data_age"])
