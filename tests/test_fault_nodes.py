@@ -690,7 +690,7 @@ async def test_realtime_progress_says_how_late_the_commands_are_and_lockstep_pro
         await harness.play(harness.world(options))
         last = capsys.readouterr().err.splitlines()[-1]  # a log, not a terminal: whole lines
         assert last.startswith(f"tick {sc.steps}/{sc.steps}") and f"live {ROBOTS}/{ROBOTS}" in last
-        assert ("ticks late" in last) == (mode == "realtime"), last
+        assert ("commands up to" in last) == (mode == "realtime"), last
 
 
 # --- the process shells' helpers ---------------------------------------------------------------------

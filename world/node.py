@@ -668,7 +668,7 @@ class WorldNode:
             f"deadline misses {self.misses}"
         )
         if self.options.mode == "realtime":  # how far the robots are behind the clock
-            text += f"  commands up to {self.lag} ticks late"
+            text += f"  commands up to {self.lag} tick{'' if self.lag == 1 else 's'} late"
         self.status.show(text, final)
 
 
