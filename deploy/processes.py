@@ -26,8 +26,6 @@ from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from nsb_swarm.protocol.keys import Keys
 
 _LOG = logging.getLogger("nsb_swarm")
@@ -265,6 +263,8 @@ def run_world(
                 return EXIT_JOIN_TIMEOUT
         if out_dir is not None:
             write_world_result(result, out_dir)
+        from nsb_swarm.world.metrics import fell_behind, staleness
+
         warning = fell_behind(staleness(result.run))
         if warning is not None:
             print(f"world: {warning}", file=sys.stderr)
@@ -293,6 +293,7 @@ def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_por
 
 def write_world_result(result, out_dir: Path) -> dict:
     """The run directory (same layout as ``simulate``) plus ``world.json`` with the network's figures."""
+    from nsb_swarm.world.metrics import staleness
     from nsb_swarm.world.rundir import write_run
 
     metrics = write_run(result.run, out_dir)
@@ -318,46 +319,6 @@ def write_world_result(result, out_dir: Path) -> dict:
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
     return metrics
-
-
-AGE_PERCENTILES = (50, 90, 99)
-
-BEHIND_TICKS = 2
-"""Realtime: a swarm whose 90th-percentile command age is above this many ticks has fallen behind the
-world's clock (a robot that keeps up answers state k within a tick or two)."""
-
-
-def age_summary(ages: np.ndarray) -> dict[str, float] | None:
-    """Mean, 50th, 90th and 99th percentiles and maximum of the finite entries of ``ages``; None when
-    there are none."""
-    finite = ages[np.isfinite(ages)]
-    if not finite.size:
-        return None
-    quantiles = {f"p{q}": float(np.percentile(finite, q)) for q in AGE_PERCENTILES}
-    return {"mean": float(finite.mean()), **quantiles, "max": float(finite.max())}
-
-
-def staleness(run) -> dict[str, dict[str, float] | None]:
-    """How old the data behind the applied commands were, in ticks, over every robot-tick with a command:
-    ``data_age_ticks`` (the oldest neighbour pose a command used) and ``command_age_ticks`` (ticks since
-    the state a command answered; always 0 in lockstep)."""
-    return {
-        f"{name}_ticks": age_summary(run.extras[name]) if name in run.extras else None
-        for name in ("data_age", "command_age")
-    }
-
-
-def fell_behind(ages: dict[str, dict[str, float] | None]) -> str | None:
-    """What to tell the user of a realtime run whose robots fell behind the world's clock (``staleness``),
-    or None if they kept up."""
-    command = ages["command_age_ticks"]
-    if command is None or command["p90"] <= BEHIND_TICKS:
-        return None
-    return (
-        f"the robots fell behind the realtime clock: a tenth of the commands applied were "
-        f"{command['p90']:.0f} or more ticks old (the oldest {command['max']:.0f}), and the run's "
-        f"dynamics include that lag; run fewer robots per core or a lower --realtime-factor"
-    )
 
 
 def _deadline_misses(run) -> tuple[int, int]:

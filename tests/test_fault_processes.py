@@ -21,8 +21,7 @@ from swarmutil import (
     write_faults,
 )
 
-from nsb_swarm.deploy.processes import age_summary
-from nsb_swarm.world.metrics import step_series
+from nsb_swarm.world.metrics import age_summary, step_series
 from nsb_swarm.world.recording import read_recording
 from nsb_swarm.world.reference import per_robot_output, simulate
 from nsb_swarm.world.rundir import read_metrics, read_run

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nsb_swarm.deploy.processes import BEHIND_TICKS, age_summary, fell_behind, staleness
+from nsb_swarm.world.metrics import BEHIND_TICKS, age_summary, fell_behind, staleness
 from nsb_swarm.world.run import RunBuilder
 from nsb_swarm.world.scenario import load_case
 
