@@ -21,6 +21,7 @@ from nsb_swarm.deploy.launch import (
 )
 from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
+from nsb_swarm.world.progress import after_status
 
 CLOCKS = ("lockstep", "realtime")
 
@@ -445,7 +446,7 @@ def _supervise(swarm, world) -> int:
             swarm.report_deaths()
             world.process.join(0.2)
     except KeyboardInterrupt:
-        print("\nlauncher: interrupted, stopping the swarm", file=sys.stderr)
+        print(f"{after_status(sys.stderr)}launcher: interrupted, stopping the swarm", file=sys.stderr)
         # Ctrl-C in a terminal reaches every process of the group, a SIGINT sent to the launcher alone
         # only the launcher: pass it on, so that the world writes the run so far and stops the robots.
         with contextlib.suppress(ProcessLookupError):

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nsb_swarm.protocol.config import DEFAULT_LEASE_S
+from nsb_swarm.world.progress import after_status
 
 TOPOLOGIES = ("peer", "router")
 TOPOLOGY_CHOICES = ("auto", *TOPOLOGIES)
@@ -290,7 +291,8 @@ class Swarm:
             ended.append(child)
             if code != 0:
                 how = f"signal {signal.Signals(-code).name}" if code < 0 else f"code {code}"
-                print(f"\nlauncher: {child.name} (pid {child.pid}) exited with {how}", file=out, flush=True)
+                text = f"{after_status(out)}launcher: {child.name} (pid {child.pid}) exited with {how}"
+                print(text, file=out, flush=True)
         return ended
 
     def stop(self, grace_s: float = 5.0) -> None:

@@ -2,7 +2,7 @@
 
 import io
 
-from nsb_swarm.world.progress import StatusLine, is_terminal
+from nsb_swarm.world.progress import StatusLine, after_status, is_terminal
 
 
 class Terminal(io.StringIO):
@@ -55,3 +55,8 @@ def test_streams_that_cannot_say_or_are_closed_are_not_terminals():
     assert not is_terminal(closed)
     assert not is_terminal(object())  # type: ignore[arg-type]
     assert is_terminal(Terminal())
+
+
+def test_a_message_after_a_status_starts_on_a_line_of_its_own():
+    assert after_status(Terminal()) == "\n"  # the status line on a terminal has no line break
+    assert after_status(io.StringIO()) == ""  # in a log its lines are whole already

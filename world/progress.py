@@ -63,3 +63,9 @@ def is_terminal(stream: TextIO) -> bool:
         return stream.isatty()
     except (AttributeError, ValueError):
         return False
+
+
+def after_status(stream: TextIO) -> str:
+    """What to write before a message on ``stream`` that may hold a ``StatusLine``: a line break on a
+    terminal (the status line there has none), nothing elsewhere (its lines are whole)."""
+    return "\n" if is_terminal(stream) else ""
