@@ -7,7 +7,8 @@ reference simulator's per-robot engine calls, so with the same inputs the comman
 
 Lockstep: the command for tick k is computed once the tick-k poses of every listed neighbour are in, or
 when ``pose_deadline_s`` passes (then with the freshest pose of each neighbour, and the age recorded).
-Realtime: the command is computed as soon as a sensed state arrives, with the latest poses.
+Realtime: the command is computed as soon as a sensed state arrives, with the latest poses; only the
+first state of a world is answered as in lockstep (the world's clock starts once every robot has).
 
 Neighbours are heard by key expression: the swarm-wide ``robot/*/pose`` when every robot interacts with
 every other, or one ``robot/{j}/pose`` subscription per listed neighbour when the interaction function
@@ -564,7 +565,9 @@ class RobotNode:
             epoch = self.epoch
             self.tick_period.start_tick()
             added = self._begin_tick(state)
-            if self.options.mode == "lockstep":
+            if self.options.mode == "lockstep" or self.done < 0:
+                # In realtime too, the first tick of a world is a barrier: its command uses every
+                # neighbour's pose of that tick, and the world's clock starts once the swarm is there.
                 await self._await_poses(state, asked=added)
             if self.epoch == epoch:  # else the world went and came back meanwhile: start over
                 self._send_command(state)

@@ -668,8 +668,9 @@ class FirstStatesLost(TransportWrapper):
 
 
 async def test_a_realtime_clock_starts_once_every_robot_has_answered_the_first_tick():
-    """The first tick is played as in lockstep: the states lost at the start are sent again and every
-    robot's command is applied; the old world's clock ran on and counted every robot as missing."""
+    """The first tick is played as in lockstep on both sides: the states lost at the start are sent again
+    and every robot's command, computed from all its neighbours' poses of that tick, is applied (the old
+    world's clock ran on and counted every robot as missing, and a robot answered with what it had)."""
     sc = scenario(horizon=2.0)
     harness = Harness(sc, mode="realtime")
     options = WorldOptions(retransmit_s=0.01, realtime_factor=10.0, stop_timeout_s=2.0)
@@ -680,6 +681,8 @@ async def test_a_realtime_clock_starts_once_every_robot_has_answered_the_first_t
     assert not extras["deadline_miss"][0].any()
     assert np.all(extras["command_age"][0] == 0)
     assert np.all(extras["data_age"][0] == 0)  # in ticks, as at every other tick
+    assert np.all(extras["neighbours_heard"][0] == ROBOTS - 1)
+    assert np.array_equal(result.run.velocities[0], recomputed(sc, sc.initial_positions))
 
 
 async def test_realtime_progress_says_how_late_the_commands_are_and_lockstep_progress_does_not(capsys):
