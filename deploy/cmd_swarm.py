@@ -41,7 +41,8 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         choices=CLOCKS,
         default="lockstep",
         help="lockstep: one barrier per tick, reproduces the reference simulator exactly; "
-        "realtime: fixed-rate world, robots compute on the latest data (default: lockstep)",
+        "realtime: fixed-rate world, robots compute on the latest data, after a first tick played as in "
+        "lockstep (default: lockstep)",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log every membership change")
     add_event_loop_argument(parser)
