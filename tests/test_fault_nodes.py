@@ -529,10 +529,12 @@ async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_res
     harness = Harness(scenario(horizon=60.0))
     gone, back, asked = 10, 20, 40
     started: dict[int, float] = {}
+    usual: dict[int, float] = {}  # the usual tick as each tick starts (idle ticks do not teach it)
 
     def nemesis(tick: int, t: float) -> None:
         loop = asyncio.get_running_loop()
         started.setdefault(tick, loop.time())
+        usual.setdefault(tick, world.usual_tick.period)
         if tick == gone:
             for i in list(harness.robots):
                 harness.kill_robot(i)
@@ -547,10 +549,9 @@ async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_res
     live = result.run.extras["live"]
     idle = [k for k in range(gone + 1, back) if not live[k].any()]
     assert len(idle) >= back - gone - 2
-    usual = world.usual_tick.period
-    assert usual > 0.0
     for k in idle:
-        assert started[k + 1] - started[k] >= 0.99 * usual, f"tick {k} took no time"
+        assert usual[k] > 0.0
+        assert started[k + 1] - started[k] >= 0.99 * usual[k], f"tick {k} took no time"
     rejoined = np.flatnonzero(live[:, 0] & ~result.run.extras["deadline_miss"][:, 0])
     assert rejoined.size and rejoined.max() > back, "robot 0, started again, never commanded again"
 
