@@ -692,7 +692,8 @@ async def test_realtime_progress_says_how_late_the_commands_are_and_lockstep_pro
         harness = Harness(sc, mode=mode)
         options = WorldOptions(realtime_factor=10.0, stop_timeout_s=2.0, progress=True)
         await harness.play(harness.world(options))
-        last = capsys.readouterr().err.splitlines()[-1]  # a log, not a terminal: whole lines
+        lines = capsys.readouterr().err.splitlines()  # a log, not a terminal: whole lines
+        last = [line for line in lines if line.startswith("tick ")][-1]
         assert last.startswith(f"tick {sc.steps}/{sc.steps}") and f"live {ROBOTS}/{ROBOTS}" in last
         assert ("commands up to" in last) == (mode == "realtime"), last
 
