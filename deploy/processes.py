@@ -261,11 +261,12 @@ def run_world(
             except JoinTimeoutError as error:
                 print(f"world: {error}", file=sys.stderr)
                 return EXIT_JOIN_TIMEOUT
-        if out_dir is not None:
-            write_world_result(result, out_dir)
         from nsb_swarm.world.metrics import fell_behind, staleness
 
-        warning = fell_behind(staleness(result.run))
+        ages = staleness(result.run)
+        if out_dir is not None:
+            write_world_result(result, out_dir, ages)
+        warning = fell_behind(ages)
         if warning is not None:
             print(f"world: {warning}", file=sys.stderr)
         return EXIT_OK
@@ -291,9 +292,9 @@ def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_por
     return sinks
 
 
-def write_world_result(result, out_dir: Path) -> dict:
-    """The run directory (same layout as ``simulate``) plus ``world.json`` with the network's figures."""
-    from nsb_swarm.world.metrics import staleness
+def write_world_result(result, out_dir: Path, ages: dict) -> dict:
+    """The run directory (same layout as ``simulate``) plus ``world.json`` with the network's figures,
+    ``ages`` being the run's ``world.metrics.staleness``."""
     from nsb_swarm.world.rundir import write_run
 
     metrics = write_run(result.run, out_dir)
@@ -305,7 +306,7 @@ def write_world_result(result, out_dir: Path) -> dict:
         "ticks_per_s": result.ticks_per_s,
         "deadline_misses": misses,
         "deadline_miss_ticks": miss_ticks,
-        "staleness": staleness(result.run),
+        "staleness": ages,
         "membership": result.membership,
         "faults": result.faults,
         "fault_counters": result.fault_counters,

@@ -550,7 +550,8 @@ class WorldNode:
             monitor["sigma_o"][i] = np.nan if c.sigma_o is None else c.sigma_o
         live = self.members.live.copy()
         self.misses += int((live & ~applied).sum())
-        self.lag = int(np.nanmax(command_age)) if applied.any() else 0
+        if zero_order_hold:  # realtime: how far behind the clock, for the progress line
+            self.lag = int(np.nanmax(command_age)) if applied.any() else 0
         extras = {
             "live": live,
             "deadline_miss": live & ~applied,
