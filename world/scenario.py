@@ -756,7 +756,7 @@ def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
     centres, radii, margin = _read_obstacles(src, obstacle_rng, arena, tries)
     goal = _read_goal(src, goal_rng, arena, centres, radii + margin, tries)
     robots, contact, sensing = _read_robots(src, robot_rng, arena, centres, radii + margin, tries)
-    scenario = Scenario(
+    return Scenario(
         name=src.get("name", "str", Path(src.file).stem),
         seed=seed,
         dt=dt,
@@ -773,11 +773,6 @@ def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
         params=params,
         description=src.get("description", "str", ""),
     )
-    try:
-        interaction_reach(scenario)
-    except ValueError as error:
-        raise src.error("controller.mu", str(error)) from None
-    return scenario
 
 
 def parse_scenario(
@@ -842,24 +837,23 @@ def load_case(
 def interaction_reach(scenario: Scenario) -> float:
     """Distance beyond which two robots cannot affect each other's command, m (inf: everyone interacts).
 
-    With a compact-support mu that is its support plus a metre of slack, so that a pair at the border
-    is listed whatever rounding the two ends use; robots listed but beyond the support contribute an
-    exact zero. The barycentre task needs the whole swarm.
-
-    Raises:
-        ValueError: the scenario's task stack needs the whole swarm but mu has compact support, or the
-            collision task reaches further than mu.
+    With a compact-support mu that is its support (or the collision distance d_c, if the collision task
+    reaches further) plus a metre of slack, so that a pair at the border is listed whatever rounding the
+    two ends use; robots listed but beyond it contribute an exact zero. It is inf, every robot hearing
+    every other, when the stack needs the whole swarm: the barycentre task, or any task below the swarm
+    task, whose Jacobian has a row towards every heard robot whatever mu gives it (mu = 0 included), so
+    that far robots shape the null space left to the tasks below.
     """
-    support = mu_support(scenario.params.mu)
-    if not support < math.hypot(*scenario.arena):
+    params = scenario.params
+    stack = params.stack
+    if "barycentre" in stack or ("swarm" in stack and stack[-1] != "swarm"):
         return math.inf
-    if "barycentre" in scenario.params.stack:
-        raise ValueError("the barycentre task needs the whole swarm: it cannot run with a compact-support mu")
-    if "collision" in scenario.params.stack and scenario.params.d_c > support:
-        raise ValueError(
-            f"the collision distance d_c = {scenario.params.d_c} m exceeds mu's support {support} m"
-        )
-    return support + 1.0
+    reach = mu_support(params.mu)
+    if "collision" in stack:
+        reach = max(reach, params.d_c)
+    if not reach < math.hypot(*scenario.arena):
+        return math.inf
+    return reach + 1.0
 
 
 def sensed_obstacles(
