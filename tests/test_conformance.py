@@ -1,0 +1,103 @@
+"""PROTOCOL.md is enough to write a compatible robot: ``foreign_robot.py``, written from it alone (its
+own keys, encoding, validation, liveliness, scenario query and lockstep sequence), takes part in a
+world's run, alone or beside the project's robots, and the run equals the reference simulator's."""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from netutil import endpoint, free_port, unique_run_id
+from swarmutil import world_json
+
+from nsb_swarm.deploy.launch import interrupt
+from nsb_swarm.world.reference import simulate
+from nsb_swarm.world.rundir import write_run
+from nsb_swarm.world.scenario import load_case
+
+pytestmark = pytest.mark.network
+
+FOREIGN = Path(__file__).with_name("foreign_robot.py")
+ROBOTS = 5
+SETTINGS = {"robots.count": ROBOTS, "run.horizon": 10.0}
+TOLERANT = ["--lease", "5"]
+"""A starved process must not drop out of the swarm, which would (rightly) change the run."""
+
+
+@contextlib.contextmanager
+def processes(logs: Path) -> Iterator[list[subprocess.Popen]]:
+    """A list to start processes into (stderr to ``logs``/<k>.log); on the way out, however the test
+    ends, each one still running is interrupted like Ctrl-C, then killed."""
+    logs.mkdir()
+    started: list[subprocess.Popen] = []
+    try:
+        yield started
+    finally:
+        for process in started:
+            interrupt(process, grace_s=10.0)
+
+
+def _start(started: list[subprocess.Popen], logs: Path, argv: list[str]) -> None:
+    with open(logs / f"{len(started)}.log", "w") as log:
+        process = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log)
+    started.append(process)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "nsb_swarm.deploy.cli", *args]
+
+
+def _sets() -> list[str]:
+    return [f"--set={key}={value!r}" for key, value in SETTINGS.items()]
+
+
+def _robot_argv(i: int, foreign: bool, run: str, port: int) -> list[str]:
+    network = ["--run", run, "--connect", endpoint(port), *TOLERANT]
+    if foreign:
+        return [sys.executable, str(FOREIGN), "--id", str(i), *network, "--pose-deadline", "10"]
+    return _cli("agent", "--id", str(i), *network, "--pose-deadline", "10")
+
+
+def _arrays(run_dir: Path) -> dict[str, np.ndarray]:
+    with np.load(run_dir / "trajectory.npz") as data:
+        return {name: data[name] for name in data.files}
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("foreign", [(0, 2, 4), tuple(range(ROBOTS))], ids=["mixed", "all-foreign"])
+def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_reference(tmp_path, foreign):
+    run, port, out = unique_run_id("conf"), free_port(), tmp_path / "run"
+    world = _cli("world", "--case", "a", *_sets(), "--run", run, "--listen", endpoint(port))
+    world += ["--out", str(out), *TOLERANT, "--deadline", "10"]
+    logs = tmp_path / "logs"
+    with processes(logs) as started:
+        _start(started, logs, world)
+        for i in range(ROBOTS):
+            _start(started, logs, _robot_argv(i, i in foreign, run, port))
+        codes = [process.wait(timeout=200) for process in started]
+    stderr = {path.name: path.read_text()[-2000:] for path in sorted(logs.iterdir())}
+    assert codes == [0] * (ROBOTS + 1), stderr
+
+    reference = tmp_path / "reference"
+    write_run(simulate(load_case("a", overrides=SETTINGS)), reference, plot=False)
+    expected, got = _arrays(reference), _arrays(out)
+    assert {"positions", "velocities", "active", "V", "sigma_o"} <= expected.keys()
+    for name, values in expected.items():
+        assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+
+    network = world_json(out)
+    assert network["deadline_misses"] == 0
+    assert {stream: counts["invalid"] for stream, counts in network["streams"].items()} == dict.fromkeys(
+        network["streams"], 0
+    )
+    reports = network["robots"]
+    assert sorted(map(int, reports)) == list(range(ROBOTS))  # every robot's counters came
+    for robot, counters in reports.items():
+        invalid = {name: value for name, value in counters.items() if name.endswith(".invalid") and value}
+        assert not invalid, (robot, invalid)
+        assert counters["pose.received"] >= (ROBOTS - 1) * 100, (robot, counters)
