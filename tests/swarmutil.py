@@ -17,6 +17,7 @@ import numpy as np
 
 from nsb_swarm.deploy.launch import interrupt
 from nsb_swarm.world.reference import simulate
+from nsb_swarm.world.rundir import write_run
 from nsb_swarm.world.scenario import load_case
 
 
@@ -88,6 +89,13 @@ def trajectory(out: Path) -> dict[str, np.ndarray]:
 def reference_positions(case: str, overrides: dict) -> np.ndarray:
     """Positions of the reference simulator's run of the same scenario."""
     return simulate(load_case(case, overrides=overrides)).positions
+
+
+def reference_trajectory(case: str, overrides: dict, out: Path) -> dict[str, np.ndarray]:
+    """The arrays of the run directory the reference simulator writes to ``out`` for the same scenario
+    (what ``trajectory`` reads of a distributed run's, but for the network's own extras)."""
+    write_run(simulate(load_case(case, overrides=overrides)), out, plot=False)
+    return trajectory(out)
 
 
 def alive(pid: int) -> bool:

@@ -13,12 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from netutil import endpoint, free_port, unique_run_id
-from swarmutil import world_json
+from swarmutil import reference_trajectory, trajectory, world_json
 
 from nsb_swarm.deploy.launch import interrupt
-from nsb_swarm.world.reference import simulate
-from nsb_swarm.world.rundir import write_run
-from nsb_swarm.world.scenario import load_case
 
 pytestmark = pytest.mark.network
 
@@ -63,11 +60,6 @@ def _robot_argv(i: int, foreign: bool, run: str, port: int) -> list[str]:
     return _cli("agent", "--id", str(i), *network, "--pose-deadline", "10")
 
 
-def _arrays(run_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(run_dir / "trajectory.npz") as data:
-        return {name: data[name] for name in data.files}
-
-
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("foreign", [(0, 2, 4), tuple(range(ROBOTS))], ids=["mixed", "all-foreign"])
 def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_reference(tmp_path, foreign):
@@ -83,9 +75,7 @@ def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_r
     stderr = {path.name: path.read_text()[-2000:] for path in sorted(logs.iterdir())}
     assert codes == [0] * (ROBOTS + 1), stderr
 
-    reference = tmp_path / "reference"
-    write_run(simulate(load_case("a", overrides=SETTINGS)), reference, plot=False)
-    expected, got = _arrays(reference), _arrays(out)
+    expected, got = reference_trajectory("a", SETTINGS, tmp_path / "reference"), trajectory(out)
     assert {"positions", "velocities", "active", "V", "sigma_o"} <= expected.keys()
     for name, values in expected.items():
         assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name

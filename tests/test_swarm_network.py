@@ -18,6 +18,7 @@ from swarmutil import (
     launch_argv,
     launched,
     reference_positions,
+    reference_trajectory,
     trajectory,
     wait_for_manifest,
     world_json,
@@ -26,6 +27,7 @@ from swarmutil import (
 from nsb_swarm.protocol.config import zenoh_config
 from nsb_swarm.protocol.keys import PROTOCOL_VERSION, Keys
 from nsb_swarm.protocol.messages import Command, Pose, encode
+from nsb_swarm.world.scenario import interaction_reach, load_case
 
 pytestmark = pytest.mark.network
 
@@ -251,12 +253,25 @@ COMPACT = [
 
 @pytest.mark.timeout(300)
 def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path):
+    """Every array of the run is the reference's but the one PROTOCOL.md names: the swarm task of a robot
+    with nobody within reach is inactive (it hears no robot; the reference's hears all, at mu = 0)."""
     settings = [*COMPACT, "run.horizon=30.0"]
-    with launched(launch_argv(tmp_path, "a", settings, TOLERANT)) as proc:
+    out = tmp_path / "run"
+    with launched(launch_argv(out, "a", settings, TOLERANT)) as proc:
         code, err = finish(proc, 280)
     assert code == 0, err
-    assert np.array_equal(trajectory(tmp_path)["positions"], reference_positions("a", _overrides(settings)))
-    world = world_json(tmp_path)
+    got, expected = trajectory(out), reference_trajectory("a", _overrides(settings), tmp_path / "reference")
+    for name, values in expected.items():
+        if name != "active":
+            assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+    positions = expected["positions"][:-1]  # those the commands of each tick were computed from
+    gaps = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=-1)
+    reach = interaction_reach(load_case("a", overrides=_overrides(settings)))
+    alone = (gaps < reach).sum(axis=-1) == 1
+    active = expected["active"].copy()
+    active[..., list(expected["tasks"]).index("swarm")] &= ~alone
+    assert np.array_equal(got["active"], active)
+    world = world_json(out)
     heard = sum(counters["pose.received"] for counters in world["robots"].values())
     all_to_all = 300 * 21 * 20
     assert heard < 0.8 * all_to_all, heard
