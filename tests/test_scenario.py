@@ -251,6 +251,19 @@ def test_overrides_and_seed_replace_file_values(tmp_path):
     assert (s.seed, s.horizon, s.steps, s.params.lambda_o) == (11, 2.0, 20, -0.5)
 
 
+def test_an_override_of_the_stack_or_the_preset_replaces_the_files_other(tmp_path):
+    """SMALL names its stack by preset: --set controller.stack=[...] replaces it, and the other way round;
+    the file (or the overrides) giving both is still refused."""
+    path = _write(tmp_path, SMALL)
+    overridden = load_scenario(path, overrides={"controller.stack": ["goal", "swarm"]})
+    assert overridden.params.stack == ("goal", "swarm")
+    both = {"controller.preset": "safe", "controller.stack": ["goal"]}
+    with pytest.raises(ScenarioError, match=r"^<overrides>: controller\.stack: give either preset or stack"):
+        load_scenario(path, overrides=both)
+    by_stack = _write(tmp_path, _with({'preset = "paper"': 'stack = ["goal"]'}))
+    assert load_scenario(by_stack, overrides={"controller.preset": "safe"}).params.stack == PRESETS["safe"]
+
+
 def test_key_lines_follow_tables_and_dotted_keys():
     text = "a = 1\n[run]\ndt = 0.1 # s\n\n[controller.mu]\nkind = 'fuzzy'\n[goal]\nx.y = 2\n"
     assert key_lines(text) == {

@@ -292,6 +292,10 @@ def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+_ALTERNATIVES = (frozenset({"controller.preset", "controller.stack"}),)
+"""Keys of which a scenario gives at most one; ``--set`` of one replaces the one the file gives."""
+
+
 class _Source:
     """The flat keys of one scenario file plus overrides, and typed getters that raise ScenarioError."""
 
@@ -307,6 +311,10 @@ class _Source:
         self.values = _flatten(tree)
         self.lines = key_lines(text)
         self.overridden = set(overrides or ())
+        for group in _ALTERNATIVES:
+            if self.overridden & group:  # an override of one replaces the file's other
+                for key in group - self.overridden:
+                    self.values.pop(key, None)
         self.values.update(overrides or {})
 
     def error(self, key: str, reason: str) -> ScenarioError:
