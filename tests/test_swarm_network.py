@@ -277,6 +277,32 @@ def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path
     assert heard < 0.8 * all_to_all, heard
 
 
+VARIANTS = {
+    "sensing-range": ["robots.sensing_range=60.0"],
+    "safe-v-max": ['controller.preset="safe"', "controller.v_max=4.0"],
+    "all-obstacles-dls": ['controller.obstacle_mode="all"', 'controller.pinv="dls"'],
+    "gazi-passino": ['controller.mu.kind="gazi-passino"'],
+    "whole-swarm-stack": ['controller.stack=["obstacle", "swarm", "goal"]', *COMPACT],
+}
+"""Controller options and scenario settings that take other paths through the world and the robots: the
+world's per-robot obstacle sensing, the collision task and saturation, every obstacle stacked with
+damped least squares, a mu other than the fuzzy one, and a compact mu whose stack needs the whole swarm."""
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_options_of_the_controller_run_distributed_exactly_as_in_the_reference(tmp_path, variant):
+    settings = [*VARIANTS[variant], "robots.count=6", "run.horizon=15.0"]
+    out = tmp_path / "run"
+    with launched(launch_argv(out, "a", settings, TOLERANT)) as proc:
+        code, err = finish(proc, 150)
+    assert code == 0, err
+    got, expected = trajectory(out), reference_trajectory("a", _overrides(settings), tmp_path / "reference")
+    for name, values in expected.items():
+        assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+    assert world_json(out)["deadline_misses"] == 0
+
+
 @pytest.mark.timeout(240)
 def test_recording_of_a_sigkilled_world_holds_every_tick_up_to_the_last_flush(tmp_path):
     """run.mcap is readable after the world dies mid-run, and what it holds is the reference's run."""
