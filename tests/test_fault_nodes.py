@@ -399,6 +399,21 @@ async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(wr
     assert plausible(np.array([-9.9e8, 9.9e8])) and not plausible(np.array([0.0, -POSITION_BOUND_M]))
 
 
+async def test_a_command_on_another_robots_key_is_invalid_and_one_for_an_old_tick_is_dropped():
+    """PROTOCOL.md: a robot_id other than the key's is invalid (class robot_id), a valid message for a
+    tick already done is dropped; neither harms the run."""
+    sc = scenario(horizon=2.0)
+
+    def command(tick: int) -> Command:
+        return Command(
+            0, tick, [1.0, 0.0], [True, True, True], 0.0, 1.0, False, False, 3, 0.0, False, None, 0.0
+        )
+
+    forgeries = [(KEYS.command(1), command(10), "command"), (KEYS.command(0), command(3), "command")]
+    result = await play_with_forgeries(sc, forgeries)
+    assert (result.stats["command"]["invalid"], result.stats["command"]["dropped"]) == (1, 1)
+
+
 async def test_a_partition_keeps_the_halves_apart_without_deadline_misses_then_heals():
     sc = scenario(horizon=5.0)
     split = PartitionSpec(groups=[[0, 1], [2, 3]])

@@ -348,10 +348,11 @@ class WorldNode:
         if item.key.endswith("/telemetry"):
             self._telemetry(item)
             return
-        command = self.stats["command"].decode_or_count(item.payload, Command, self.n, key=item.key)
+        robot = self.robot_of(item.key)  # a command for another robot is invalid (class robot_id)
+        command = self.stats["command"].decode_or_count(item.payload, Command, self.n, item.key, robot)
         if command is None:
             return
-        if command.robot_id != self.robot_of(item.key) or not self._fresh(command):
+        if not self._fresh(command):
             self.stats["command"].dropped += 1
             return
         if not plausible(self.builder.positions[command.robot_id] + self.scenario.dt * command.velocity):
@@ -363,8 +364,9 @@ class WorldNode:
         self.commands[command.robot_id] = command
 
     def _telemetry(self, item: Sample) -> None:
-        telemetry = self.stats["telemetry"].decode_or_count(item.payload, Telemetry, self.n, key=item.key)
-        if telemetry is not None and telemetry.robot_id == self.robot_of(item.key):
+        robot = self.robot_of(item.key)
+        telemetry = self.stats["telemetry"].decode_or_count(item.payload, Telemetry, self.n, item.key, robot)
+        if telemetry is not None:
             self.robot_counters[telemetry.robot_id] = dict(telemetry.fields)
 
     def _fresh(self, command: Command) -> bool:
