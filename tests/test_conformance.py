@@ -1,6 +1,7 @@
-"""PROTOCOL.md is enough to write a compatible robot: ``foreign_robot.py``, written from it alone (its
-own keys, encoding, validation, liveliness, scenario query and lockstep sequence), takes part in a
-world's run, alone or beside the project's robots, and the run equals the reference simulator's."""
+"""PROTOCOL.md is enough to write a compatible robot or world: ``foreign_robot.py``, written from it
+alone (its own keys, encoding, validation, liveliness, scenario query and lockstep sequence), takes
+part in a world's run, alone or beside the project's robots, and ``foreign_world.py``, likewise, plays
+a run with the project's robots; each run equals the reference simulator's."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from nsb_swarm.deploy.launch import interrupt
 pytestmark = pytest.mark.network
 
 FOREIGN = Path(__file__).with_name("foreign_robot.py")
+FOREIGN_WORLD = Path(__file__).with_name("foreign_world.py")
 ROBOTS = 5
 SETTINGS = {"robots.count": ROBOTS, "run.horizon": 10.0}
 TOLERANT = ["--lease", "5"]
@@ -49,8 +51,8 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "nsb_swarm.deploy.cli", *args]
 
 
-def _sets() -> list[str]:
-    return [f"--set={key}={value!r}" for key, value in SETTINGS.items()]
+def _sets(settings: dict = SETTINGS) -> list[str]:
+    return [f"--set={key}={value!r}" for key, value in settings.items()]
 
 
 def _robot_argv(i: int, foreign: bool, run: str, port: int) -> list[str]:
@@ -91,3 +93,31 @@ def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_r
         invalid = {name: value for name, value in counters.items() if name.endswith(".invalid") and value}
         assert not invalid, (robot, invalid)
         assert counters["pose.received"] >= (ROBOTS - 1) * 100, (robot, counters)
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize(
+    ("case", "extra"), [("a", {}), ("b", {"robots.sensing_range": 20.0})], ids=["a", "b-sensing-range"]
+)
+def test_a_world_written_from_the_spec_alone_plays_the_reference_run_with_the_projects_robots(
+    tmp_path, case, extra
+):
+    settings = {**SETTINGS, **extra}
+    run, port, out = unique_run_id("confw"), free_port(), tmp_path / "run.npz"
+    world = [sys.executable, str(FOREIGN_WORLD), "--case", case, *_sets(settings), "--run", run]
+    world += ["--listen", endpoint(port), "--out", str(out), *TOLERANT, "--deadline", "10"]
+    logs = tmp_path / "logs"
+    with processes(logs) as started:
+        _start(started, logs, world)
+        for i in range(ROBOTS):
+            _start(started, logs, _robot_argv(i, False, run, port))
+        codes = [process.wait(timeout=200) for process in started]
+    stderr = {path.name: path.read_text() for path in sorted(logs.iterdir())}
+    assert codes == [0] * (ROBOTS + 1), stderr
+    assert not [name for name, text in stderr.items() if "invalid" in text], stderr  # robots warn on any
+
+    expected = reference_trajectory(case, settings, tmp_path / "reference")
+    with np.load(out) as got:
+        assert got["deadline_misses"] == 0
+        for name in ("positions", "velocities"):
+            assert np.array_equal(got[name], expected[name]), name
