@@ -331,6 +331,8 @@ class RobotNode:
         commanding: set once the robot has sent its first command (it has joined a running swarm).
         asked_again: the world has re-sent the state of the tick under way (our command is late): the
             robot retries at once instead of after its own, possibly backed-off, retry delay.
+        taken: the state the robot last took up; a newer one replacing another it never took up (a
+            realtime robot behind the world's clock) counts that one as dropped.
     """
 
     def __init__(
@@ -360,6 +362,7 @@ class RobotNode:
         self.stop_reason = ""
         self.world_gone_since: float | None = None
         self.state: SensedState | None = None
+        self.taken: SensedState | None = None
         self.done = -1
         self.asked_again = False
         self.tick_period = TickPeriod()
@@ -507,6 +510,8 @@ class RobotNode:
         if state is None:
             return
         if self.state is None or state.tick > self.state.tick:
+            if self.state is not None and self.state is not self.taken:
+                self.stats["state"].dropped += 1  # superseded before the robot took it up (realtime)
             self.state = state
             return
         self.stats["state"].dropped += 1
@@ -562,7 +567,7 @@ class RobotNode:
             if state is None or state.tick <= self.done:
                 await self._next_events(timeout=1.0)
                 continue
-            epoch = self.epoch
+            epoch, self.taken = self.epoch, state
             self.tick_period.start_tick()
             added = self._begin_tick(state)
             if self.options.mode == "lockstep" or self.done < 0:

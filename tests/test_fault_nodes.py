@@ -669,6 +669,21 @@ async def test_realtime_under_loss_holds_the_last_command_and_records_the_ages()
     assert np.all(np.isfinite(extras["command_age"][5:]))
 
 
+async def test_a_realtime_robot_counts_every_state_it_never_took_up_as_dropped():
+    """A world ten times faster than its robots can follow: a robot answers only the newest state it holds,
+    and each state it received is answered, or counted dropped (superseded, or old), but for at most the
+    one it held when the world stopped."""
+    harness = Harness(scenario(horizon=6.0), mode="realtime")
+    result = await harness.play(harness.world(WorldOptions(realtime_factor=200.0, stop_timeout_s=2.0)))
+    superseded = 0
+    for counters in result.robot_counters.values():
+        answered = counters["command.sent"] - counters.get("node.commands_resent", 0)
+        unaccounted = counters["state.received"] - answered - counters["state.dropped"]
+        assert 0 <= unaccounted <= 1, counters
+        superseded += counters["state.received"] - answered
+    assert superseded > 10  # the case of interest did occur
+
+
 class FirstStatesLost(TransportWrapper):
     """A world's transport that loses the first state it sends each robot, as links still forming do."""
 
