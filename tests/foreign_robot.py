@@ -1,16 +1,27 @@
 """A robot process written from PROTOCOL.md alone.
 
-The tests run this file as one (or several) of a lockstep world's robots to check that the wire
-protocol specification is sufficient for a third party: everything on the wire (Zenoh session,
-keys, MessagePack encoding and validation, liveliness, the scenario query, the tick sequence with
-its deadline and retries) is implemented here from the specification, with only ``zenoh``,
-``msgpack``, ``numpy`` and the standard library. The control law is not part of the protocol, so
-it is the project's own: ``Scenario.from_dict`` to read the controller parameters and
+The tests run this file as one (or several) of a world's robots to check that the wire protocol
+specification is sufficient for a third party: everything on the wire (Zenoh session, keys,
+MessagePack encoding and validation, liveliness, the scenario query, the tick sequences with their
+deadline and retries, the QoS of each stream) is implemented here from the specification, with only
+``zenoh``, ``msgpack``, ``numpy`` and the standard library. The control law is not part of the
+protocol, so it is the project's own: ``Scenario.from_dict`` to read the controller parameters and
 ``robot_velocity`` to compute the command.
+
+Both clock modes of the protocol are spoken (``--clock``, as the world's):
+
+- ``lockstep`` (default, section 5): every tick is a barrier; the robot answers a tick once it
+  holds every listed neighbour's pose of that tick, or at its pose deadline, retrying meanwhile.
+- ``realtime`` (section 6): the first tick a world plays (and the first after a ``resume``) is
+  played as in lockstep; from then on every new state is answered at once from the freshest
+  neighbour poses held (a state superseded before it was answered is dropped), ``max_age`` is in
+  seconds of simulated time, and the data streams are published with congestion control DROP,
+  best effort (section 9).
 
 Usage::
 
     python tests/foreign_robot.py --id I --run RUN_ID --connect tcp/127.0.0.1:7447 [--prefix nsb]
+        [--clock {lockstep,realtime}]
 """
 
 from __future__ import annotations
@@ -49,6 +60,7 @@ STARTUP_TIMEOUT_S = 30.0
 SCENARIO_QUERY_TIMEOUT_S = 1.0
 POSE_QUERY_TIMEOUT_S = 1.0
 MAX_WAIT_S = 0.2
+COALESCE_MAX_S = 0.01
 WARN_INTERVAL_S = 5.0
 
 log = logging.getLogger("foreign_robot")
@@ -198,6 +210,7 @@ class Pose:
 
     robot_id: int
     tick: int
+    t: float
     position: list[float]
 
 
@@ -232,7 +245,7 @@ def parse_pose(payload: bytes, key_id: int, n_robots: int, dt: float) -> Pose:
     check_robot_id(robot_id, n_robots, key_id)
     check_clock(tick, t, dt)
     check_range(position)
-    return Pose(robot_id, tick, position)
+    return Pose(robot_id, tick, t, position)
 
 
 def parse_control(payload: bytes) -> str:
@@ -357,14 +370,17 @@ def zenoh_config(connect: list[str], listen: list[str], lease_s: float) -> zenoh
     return config
 
 
-def lockstep_publisher(session: zenoh.Session, key: str, priority: zenoh.Priority) -> Any:
-    """A lockstep publisher: congestion control BLOCK, reliable, not express."""
+def stream_publisher(
+    session: zenoh.Session, key: str, priority: zenoh.Priority, *, realtime: bool, express: bool
+) -> Any:
+    """A data stream's publisher (section 9): lockstep BLOCK, reliable, not express; realtime
+    DROP, best effort, and express when asked."""
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=zenoh.CongestionControl.DROP if realtime else zenoh.CongestionControl.BLOCK,
         priority=priority,
-        reliability=zenoh.Reliability.RELIABLE,
-        express=False,
+        reliability=zenoh.Reliability.BEST_EFFORT if realtime else zenoh.Reliability.RELIABLE,
+        express=realtime and express,
     )
 
 
@@ -385,6 +401,7 @@ class Options:
     pose_deadline_s: float
     retransmit_s: float
     world_timeout_s: float
+    clock: str = "lockstep"
 
 
 @dataclass
@@ -399,7 +416,8 @@ class Pending:
 
 
 class Robot:
-    """One lockstep robot: joins, answers every tick, exits on ``stop``."""
+    """One robot: joins, answers every tick (lockstep) or every fresh state (realtime), exits on
+    ``stop``."""
 
     def __init__(self, options: Options) -> None:
         self.opt = options
@@ -411,11 +429,12 @@ class Robot:
         self.token: Any = None
         self.pose_pub: Any = None
         self.command_pub: Any = None
+        self.telemetry_pub: Any = None
         self.scenario: Scenario | None = None
         self.n_robots = 0
         self.dt = 0.0
         self.latest_pose: bytes | None = None
-        self.poses: dict[int, dict[int, list[float]]] = {}
+        self.poses: dict[int, dict[int, Pose]] = {}
         self.gone: set[int] = set()
         self.current: int | None = None
         self.answer: bytes | None = None
@@ -427,6 +446,10 @@ class Robot:
         self.world_seen = False
         self.world_gone_at: float | None = None
         self.stopping = False
+        self.realtime = options.clock == "realtime"
+        self.play_first = True
+        self.due: SensedState | None = None
+        self.due_since = 0.0
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -465,17 +488,12 @@ class Robot:
 
     def publish_telemetry(self) -> None:
         """Publish the robot's counters on its telemetry key."""
-        if self.scenario is None:
+        if self.telemetry_pub is None:
             return
         payload = encode(
             "telemetry", {"robot_id": self.opt.robot_id, "fields": self.stats.telemetry_fields()}
         )
-        self.session.put(
-            f"{self.base}/robot/{self.opt.robot_id}/telemetry",
-            payload,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.DATA_LOW,
-        )
+        self.telemetry_pub.put(payload)
 
     # -- joining -------------------------------------------------------------------------------
 
@@ -532,8 +550,11 @@ class Robot:
     def declare(self) -> None:
         """Publishers, subscribers, the latched pose queryable, then the liveliness token."""
         me, session, put = self.opt.robot_id, self.session, self.events.put
-        self.pose_pub = lockstep_publisher(session, f"{self.base}/robot/{me}/pose", zenoh.Priority.DATA)
-        self.command_pub = lockstep_publisher(session, f"{self.base}/robot/{me}/command", zenoh.Priority.DATA)
+        own = f"{self.base}/robot/{me}"
+        data, low, rt = zenoh.Priority.DATA, zenoh.Priority.DATA_LOW, self.realtime
+        self.pose_pub = stream_publisher(session, f"{own}/pose", data, realtime=rt, express=True)
+        self.command_pub = stream_publisher(session, f"{own}/command", data, realtime=rt, express=True)
+        self.telemetry_pub = stream_publisher(session, f"{own}/telemetry", low, realtime=rt, express=False)
         liveliness = session.liveliness()
 
         def forward(kind: str) -> Any:
@@ -548,7 +569,7 @@ class Robot:
             session.declare_queryable(f"{self.base}/robot/{me}/pose", self.serve_pose),
         ]
         self.token = liveliness.declare_token(f"{self.base}/alive/robot/{me}")
-        log.info("joined run %s as robot %d", self.base, me)
+        log.info("joined run %s as robot %d (%s)", self.base, me, self.opt.clock)
 
     def serve_pose(self, query: zenoh.Query) -> None:
         """Queryable callback: answer with the latest pose (nothing before the first)."""
@@ -578,6 +599,7 @@ class Robot:
                 return 0
             if kind in handlers and handlers[kind](key, item):
                 return 0
+            self.answer_due()
             if self.on_timers():
                 return 0
 
@@ -614,6 +636,15 @@ class Robot:
             self.stats.invalid("state", exc)
             return False
         stats.received += 1
+        if self.realtime:
+            self.on_state_realtime(state)
+        else:
+            self.on_state_lockstep(state)
+        return False
+
+    def on_state_lockstep(self, state: SensedState) -> None:
+        """Lockstep: start a newer tick, re-answer the current one, or retry it at once."""
+        stats = self.stats["state"]
         if self.current is None or state.tick > self.current:
             self.start_tick(state)
         elif state.tick == self.current and self.answer is not None:
@@ -624,7 +655,23 @@ class Robot:
             self.retry(scheduled=False)
         else:
             stats.dropped += 1
-        return False
+
+    def on_state_realtime(self, state: SensedState) -> None:
+        """Realtime: play the first new state as in lockstep; later ones are answered fresh."""
+        stats = self.stats["state"]
+        if self.current is not None and state.tick <= self.current:
+            self.on_state_lockstep(state)
+        elif self.play_first:
+            self.play_first = False
+            self.start_tick(state)
+        elif self.due is not None and state.tick <= self.due.tick:
+            stats.dropped += 1
+        else:
+            if self.due is not None:
+                stats.dropped += 1
+            else:
+                self.due_since = time.monotonic()
+            self.pending, self.due = None, state
 
     def on_pose(self, key: str, item: Any) -> bool:
         """A neighbour's ``pose`` (published, or a reply to a latched-pose query)."""
@@ -640,17 +687,24 @@ class Robot:
             return False
         stats.received += 1
         held = self.poses.setdefault(pose.robot_id, {})
-        if (self.current is not None and pose.tick < self.current) or pose.tick in held:
+        if self.stale_pose(pose, held):
             stats.dropped += 1
             return False
-        held[pose.tick] = pose.position
+        held[pose.tick] = pose
         if self.pending is not None and pose.tick == self.pending.state.tick:
             self.pending.fruitful |= not isinstance(item, zenoh.Sample)
             self.try_answer()
         return False
 
+    def stale_pose(self, pose: Pose, held: dict[int, Pose]) -> bool:
+        """Lockstep: a pose of a tick already past or held; realtime: one no fresher than held."""
+        if self.realtime:
+            return any(tick >= pose.tick for tick in held)
+        return (self.current is not None and pose.tick < self.current) or pose.tick in held
+
     def on_control(self, key: str, sample: zenoh.Sample) -> bool:
-        """A ``control``: True (leave) on ``stop``."""
+        """A ``control``: True (leave) on ``stop``; realtime: after ``resume``, play the next new
+        state as in lockstep."""
         if sample.kind != zenoh.SampleKind.PUT:
             return False
         try:
@@ -660,6 +714,8 @@ class Robot:
             return False
         self.stats["control"].received += 1
         log.info("control: %s", kind)
+        if kind == "resume" and self.realtime:
+            self.play_first = True
         return kind == "stop"
 
     def on_alive_robot(self, key: str, sample: zenoh.Sample) -> bool:
@@ -683,7 +739,8 @@ class Robot:
             return False
         if self.world_seen and self.world_gone_at is not None:
             log.info("a world is back: forgetting the ticks handled")
-            self.current, self.answer, self.pending = None, None, None
+            self.current, self.answer, self.pending, self.due = None, None, None, None
+            self.play_first = True
             self.poses.clear()
             self.last_state_at = None
         self.world_seen, self.world_gone_at = True, None
@@ -692,9 +749,9 @@ class Robot:
     # -- one tick ------------------------------------------------------------------------------
 
     def first_delay(self) -> float:
-        """Twice the usual tick, never less than the retransmit interval."""
+        """Twice the usual tick, never less than the retransmit interval nor more than ten of them."""
         usual = self.tick_mean if self.tick_mean is not None else 0.0
-        return max(self.opt.retransmit_s, 2.0 * usual)
+        return min(max(self.opt.retransmit_s, 2.0 * usual), 10 * self.opt.retransmit_s)
 
     def time_tick(self, now: float) -> None:
         """Update the running mean tick (state to state) over the ticks that needed no retry."""
@@ -741,7 +798,7 @@ class Robot:
         """Re-publish the own pose and ask for the latched pose of each missing neighbour."""
         pending = self.pending
         if scheduled:
-            cap = max(10 * self.opt.retransmit_s, pending.delay)
+            cap = 10 * self.opt.retransmit_s
             pending.delay = self.first_delay() if pending.fruitful else min(2 * pending.delay, cap)
             pending.next_retry = time.monotonic() + pending.delay
         pending.fruitful, self.tick_retried = False, True
@@ -752,7 +809,7 @@ class Robot:
                 self.on_pose_reply,
                 timeout=POSE_QUERY_TIMEOUT_S,
                 congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.DATA,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
             )
 
     def on_pose_reply(self, reply: zenoh.Reply) -> None:
@@ -760,18 +817,38 @@ class Robot:
         if reply.ok is not None:
             self.events.put(("pose_reply", str(reply.ok.key_expr), reply))
 
-    def answer_tick(self, state: SensedState) -> None:
-        """Compute u_i from the neighbour poses held and send the ``command``."""
+    def answer_due(self) -> None:
+        """Realtime: answer the newest state once the queue is drained (or it has waited long
+        enough): publish the pose of that state, then its ``command``."""
+        if self.due is None:
+            return
+        if not self.events.empty() and time.monotonic() - self.due_since < COALESCE_MAX_S:
+            return
+        state, self.due = self.due, None
+        self.current, self.answer = state.tick, None
+        self.prune_poses(state.tick)
+        self.publish_pose(state)
+        self.answer_tick(state)
+
+    def heard(self, state: SensedState) -> tuple[np.ndarray, np.ndarray, list[float]]:
+        """Positions (own and neighbours'), which are known, and the age of each pose used: for
+        each listed neighbour, its freshest pose not ahead of the state (ticks in lockstep,
+        seconds of simulated time in realtime)."""
         positions = np.full((self.n_robots, 2), np.nan)
         known = np.zeros(self.n_robots, dtype=bool)
         positions[self.opt.robot_id] = state.position
-        ages = []
+        ages: list[float] = []
         for j in state.neighbours:
             usable = [k for k in self.poses.get(j, {}) if k <= state.tick]
             if usable:
-                freshest = max(usable)
-                positions[j], known[j] = self.poses[j][freshest], True
-                ages.append(state.tick - freshest)
+                pose = self.poses[j][max(usable)]
+                positions[j], known[j] = pose.position, True
+                ages.append(state.t - pose.t if self.realtime else state.tick - pose.tick)
+        return positions, known, ages
+
+    def answer_tick(self, state: SensedState) -> None:
+        """Compute u_i from the neighbour poses held and send the ``command``."""
+        positions, known, ages = self.heard(state)
         obstacles = np.array(state.obstacles, dtype=float).reshape(-1, 2)
         out = robot_velocity(
             self.opt.robot_id,
@@ -788,7 +865,7 @@ class Robot:
         self.stats["command"].sent += 1
 
 
-def encode_command(robot_id: int, tick: int, out: Any, heard: int, ages: list[int]) -> bytes:
+def encode_command(robot_id: int, tick: int, out: Any, heard: int, ages: list[float]) -> bytes:
     """Encode the ``command`` of one tick from the controller's output."""
     sigma_o = float(out.sigma_o[0])
     fields = {
@@ -815,15 +892,22 @@ def encode_command(robot_id: int, tick: int, out: Any, heard: int, ages: list[in
 
 def parse_args(argv: list[str] | None = None) -> Options:
     """Parse the command line into Options."""
-    parser = argparse.ArgumentParser(description="A lockstep robot written from PROTOCOL.md.")
+    parser = argparse.ArgumentParser(description="A robot written from PROTOCOL.md.")
     parser.add_argument("--id", type=int, required=True, help="robot id, 0 <= I < N")
     parser.add_argument("--run", required=True, help="the run id (one key chunk)")
     parser.add_argument("--connect", "-e", action="append", required=True, help="endpoint")
     parser.add_argument("--prefix", default="nsb", help="first key chunk (default: nsb)")
     parser.add_argument("--listen", "-l", action="append", help="default tcp/127.0.0.1:0")
     parser.add_argument("--lease", type=float, default=1.5, help="transport lease, s")
-    parser.add_argument("--pose-deadline", type=float, default=2.0, help="s (default 2)")
-    parser.add_argument("--retransmit", type=float, default=0.1, help="s (default 0.1)")
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="the world's clock mode (default: lockstep)",
+    )
+    first = "; realtime: first tick only"
+    parser.add_argument("--pose-deadline", type=float, default=2.0, help=f"s (default 2{first})")
+    parser.add_argument("--retransmit", type=float, default=0.1, help=f"s (default 0.1{first})")
     parser.add_argument("--world-timeout", type=float, default=30.0, help="s (default 30)")
     args = parser.parse_args(argv)
     if args.id < 0:
@@ -843,6 +927,7 @@ def parse_args(argv: list[str] | None = None) -> Options:
         pose_deadline_s=args.pose_deadline,
         retransmit_s=args.retransmit,
         world_timeout_s=args.world_timeout,
+        clock=args.clock,
     )
 
 

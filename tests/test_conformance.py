@@ -55,11 +55,24 @@ def _sets(settings: dict = SETTINGS) -> list[str]:
     return [f"--set={key}={value!r}" for key, value in settings.items()]
 
 
-def _robot_argv(i: int, foreign: bool, run: str, port: int) -> list[str]:
-    network = ["--run", run, "--connect", endpoint(port), *TOLERANT]
+def _robot_argv(i: int, foreign: bool, run: str, port: int, clock: str = "lockstep") -> list[str]:
+    network = ["--run", run, "--connect", endpoint(port), *TOLERANT, "--clock", clock]
     if foreign:
         return [sys.executable, str(FOREIGN), "--id", str(i), *network, "--pose-deadline", "10"]
     return _cli("agent", "--id", str(i), *network, "--pose-deadline", "10")
+
+
+def _no_invalid_message(network: dict) -> None:
+    """No stream of the world's and none of any robot's (each reports its counters) counted an invalid
+    message."""
+    assert {stream: counts["invalid"] for stream, counts in network["streams"].items()} == dict.fromkeys(
+        network["streams"], 0
+    )
+    reports = network["robots"]
+    assert sorted(map(int, reports)) == list(range(ROBOTS))  # every robot's counters came
+    for robot, counters in reports.items():
+        invalid = {name: value for name, value in counters.items() if name.endswith(".invalid") and value}
+        assert not invalid, (robot, invalid)
 
 
 @pytest.mark.timeout(240)
@@ -84,15 +97,36 @@ def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_r
 
     network = world_json(out)
     assert network["deadline_misses"] == 0
-    assert {stream: counts["invalid"] for stream, counts in network["streams"].items()} == dict.fromkeys(
-        network["streams"], 0
-    )
-    reports = network["robots"]
-    assert sorted(map(int, reports)) == list(range(ROBOTS))  # every robot's counters came
-    for robot, counters in reports.items():
-        invalid = {name: value for name, value in counters.items() if name.endswith(".invalid") and value}
-        assert not invalid, (robot, invalid)
+    _no_invalid_message(network)
+    for robot, counters in network["robots"].items():
         assert counters["pose.received"] >= (ROBOTS - 1) * 100, (robot, counters)
+
+
+@pytest.mark.timeout(240)
+def test_a_realtime_robot_written_from_the_spec_alone_takes_part_in_a_realtime_run(tmp_path):
+    """Realtime (PROTOCOL.md section 6), three foreign robots beside two of the project's, 4x faster
+    than real time: the first tick, played as in lockstep, is the reference's bit for bit; from then on
+    every robot's command is in force at every tick (zero-order hold) and no message is invalid."""
+    run, port, out = unique_run_id("confrt"), free_port(), tmp_path / "run"
+    world = _cli("world", "--case", "a", *_sets(), "--run", run, "--listen", endpoint(port))
+    world += ["--out", str(out), *TOLERANT, "--clock", "realtime", "--realtime-factor", "4"]
+    logs = tmp_path / "logs"
+    with processes(logs) as started:
+        _start(started, logs, world)
+        for i in range(ROBOTS):
+            _start(started, logs, _robot_argv(i, i in (0, 2, 4), run, port, clock="realtime"))
+        codes = [process.wait(timeout=200) for process in started]
+    stderr = {path.name: path.read_text()[-2000:] for path in sorted(logs.iterdir())}
+    assert codes == [0] * (ROBOTS + 1), stderr
+
+    expected, got = reference_trajectory("a", SETTINGS, tmp_path / "reference"), trajectory(out)
+    assert np.array_equal(got["velocities"][0], expected["velocities"][0])
+    assert np.array_equal(got["positions"][:2], expected["positions"][:2])
+    assert not got["extra_deadline_miss"].any()
+    network = world_json(out)
+    _no_invalid_message(network)
+    for robot, counters in network["robots"].items():
+        assert counters["command.sent"] >= 10, (robot, counters)
 
 
 @pytest.mark.timeout(240)
