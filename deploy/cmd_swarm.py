@@ -440,19 +440,32 @@ def _fill_by_size(args: argparse.Namespace, n: int) -> None:
             setattr(args, flag, value)
 
 
+class _TerminatedError(Exception):
+    """The launcher was sent SIGTERM (``kill``, a service manager, a container stopping)."""
+
+
+def _raise_terminated(signum: int, frame) -> None:
+    raise _TerminatedError
+
+
 def _supervise(swarm, world) -> int:
-    """Watch the children until the world ends; Ctrl-C lets the world write what it has, then stops all."""
+    """Watch the children until the world ends; Ctrl-C (SIGINT) or SIGTERM lets the world write what it
+    has, then stops all, and the launcher exits once they have."""
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         while world.process.is_alive():
             swarm.report_deaths()
             world.process.join(0.2)
-    except KeyboardInterrupt:
-        print(f"{after_status(sys.stderr)}launcher: interrupted, stopping the swarm", file=sys.stderr)
-        # Ctrl-C in a terminal reaches every process of the group, a SIGINT sent to the launcher alone
+    except (KeyboardInterrupt, _TerminatedError) as stop:
+        signum = signal.SIGTERM if isinstance(stop, _TerminatedError) else signal.SIGINT
+        print(f"{after_status(sys.stderr)}launcher: {signum.name}, stopping the swarm", file=sys.stderr)
+        # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher alone
         # only the launcher: pass it on, so that the world writes the run so far and stops the robots.
         with contextlib.suppress(ProcessLookupError):
-            os.kill(world.pid, signal.SIGINT)
+            os.kill(world.pid, signum)
         world.process.join(30.0)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     swarm.report_deaths()
     robots = [c for c in swarm.children.values() if c.name.startswith("robot")]
     deadline = time.monotonic() + 10.0

@@ -103,21 +103,27 @@ def test_sigkilled_robot_is_noticed_within_a_second_and_the_rest_converge(tmp_pa
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("to_group", [False, True], ids=["launcher-alone", "process-group"])
-def test_a_sigint_stops_the_swarm_and_writes_the_run_so_far(tmp_path, to_group):
+@pytest.mark.parametrize(
+    ("signum", "to_group"),
+    [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, False)],
+    ids=["launcher-alone", "process-group", "sigterm"],
+)
+def test_a_sigint_or_sigterm_stops_the_swarm_and_writes_the_run_so_far(tmp_path, signum, to_group):
     """Ctrl-C in a terminal reaches every process of the group; a tool may signal the launcher's pid
-    alone, and then the world must hear of it too, not run on until the launcher gives up on it."""
+    alone (SIGINT, or SIGTERM as kill and service managers do), and then the world must hear of it too,
+    and the launcher exit only once the run is written."""
     with launched(launch_argv(tmp_path, "a", SMALL), new_session=to_group) as proc:  # 200 s horizon
         manifest = wait_for_manifest(tmp_path, proc)
         time.sleep(3.0)
         if to_group:
-            os.killpg(proc.pid, signal.SIGINT)
+            os.killpg(proc.pid, signum)
         else:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signum)
         code, err = finish(proc, 20)
     assert code == 0, err
+    assert f"launcher: {signal.Signals(signum).name}, stopping the swarm" in err
     world = world_json(tmp_path)
-    assert world["stop_reason"] == "SIGINT" and 0 < world["ticks"] < 2000
+    assert world["stop_reason"] == signal.Signals(signum).name and 0 < world["ticks"] < 2000
     assert len(trajectory(tmp_path)["positions"]) == world["ticks"] + 1
     assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
 
