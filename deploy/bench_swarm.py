@@ -682,6 +682,7 @@ def _row(n: int, row: dict) -> str:
         f"({agents['cpu_ms_per_tick_mean']:.2f} with start-up), {services}  "
         f"RSS {agents['rss_mb_mean']:.0f} MB (max {agents['rss_mb_max']:.0f}, USS "
         f"{agents['uss_mb_mean']:.0f})  deliveries/tick {swarm[0]['messages_per_tick']['delivered']:.0f}"
+        f" (poses heard {swarm[0]['messages_per_tick']['poses_heard']:.0f})"
         f"  (medians of {row['rounds']} rounds)"
     )
 

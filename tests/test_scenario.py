@@ -240,6 +240,12 @@ def test_override_errors_name_the_overrides(tmp_path):
         load_scenario(_write(tmp_path, SMALL), overrides={"robots.count": 0})
 
 
+def test_a_table_checked_as_a_whole_names_the_overrides_when_they_changed_it(tmp_path):
+    overrides = {"controller.mu.kind": "gazi-passino", "controller.mu.a": 0.3, "controller.mu.b": 0.2}
+    with pytest.raises(ScenarioError, match=r"^<overrides>: controller\.mu: bad gazi-passino mu"):
+        load_scenario(_write(tmp_path, SMALL), overrides=overrides)
+
+
 def test_a_negative_seed_is_refused(tmp_path):
     with pytest.raises(ScenarioError, match=r"^<overrides>: run\.seed: a seed is a non-negative integer"):
         load_scenario(_write(tmp_path, SMALL), seed=-1)

@@ -318,8 +318,10 @@ class _Source:
         self.values.update(overrides or {})
 
     def error(self, key: str, reason: str) -> ScenarioError:
-        """A ScenarioError for ``key``, located at the key or else at its nearest written table."""
-        if key in self.overridden:
+        """A ScenarioError for ``key``, located at the key or else at its nearest written table; a key
+        overridden, or a table with a key overridden, is the overrides' (the values checked together are
+        the table as overridden)."""
+        if key in self.overridden or any(name.startswith(f"{key}.") for name in self.overridden):
             return ScenarioError(_OVERRIDES, key, None, reason)
         parts = key.split(".")
         for depth in range(len(parts), 0, -1):
