@@ -78,7 +78,8 @@ def add_parsers(subparsers: Any) -> None:
     parser.add_argument(
         "--report-only",
         action="store_true",
-        help="run nothing: rebuild DIR/report.json and DIR/report.png from the runs already in DIR",
+        help="run nothing: rebuild DIR/report.json and DIR/report.png from the runs already in DIR (the "
+        "seeds found there, or those of --seeds)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the summary")
     add_live_argument(parser, "each faulty run, as it runs (needs --jobs 1),")
@@ -87,7 +88,7 @@ def add_parsers(subparsers: Any) -> None:
 
 def run_experiment_command(args: argparse.Namespace) -> int:
     """The ``experiment`` command; returns the exit code."""
-    from nsb_swarm.deploy.experiment import RunOptions, report_experiment, run_experiment
+    from nsb_swarm.deploy.experiment import RunOptions, report_experiment, run_experiment, seeds_in
     from nsb_swarm.deploy.schedule import ScheduleError, load_experiment
     from nsb_swarm.world.scenario import ScenarioError
 
@@ -110,6 +111,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         experiment = load_experiment(args.experiment)
         seeds = experiment.run_seeds if args.seeds is None else tuple(range(args.seeds))
         if args.report_only:
+            seeds = seeds_in(args.out) if args.seeds is None else seeds
             report = report_experiment(experiment, args.out, seeds, {"report_only": True})
         else:
             report = run_experiment(experiment, args.out, seeds, args.jobs, options, progress)

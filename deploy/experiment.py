@@ -133,6 +133,22 @@ def seed_dir(out: Path, seed: int) -> Path:
     return Path(out) / f"seed-{seed}"
 
 
+def seeds_in(out: Path) -> tuple[int, ...]:
+    """The seeds whose run directories (``seed_dir``) are in ``out``, ascending.
+
+    Raises:
+        ValueError: there are none.
+    """
+    found = sorted(
+        int(path.name.removeprefix("seed-"))
+        for path in Path(out).glob("seed-*")
+        if path.is_dir() and path.name.removeprefix("seed-").isdigit()
+    )
+    if not found:
+        raise ValueError(f"no seed-<s> run directories in {out}")
+    return tuple(found)
+
+
 def plan_runs(
     experiment: Experiment, out: Path, seeds: Sequence[int], options: RunOptions = RunOptions()
 ) -> list[RunSpec]:

@@ -21,7 +21,7 @@ import pytest
 from matplotlib.image import imread
 
 from nsb_swarm.deploy.cli import main as cli_main
-from nsb_swarm.deploy.experiment import RunOptions, plan_runs, run_one, scenario_argv, toml_value
+from nsb_swarm.deploy.experiment import RunOptions, plan_runs, run_one, scenario_argv, seeds_in, toml_value
 from nsb_swarm.deploy.nemesis import (
     CONT,
     CRASH_WORLD,
@@ -507,3 +507,13 @@ def test_a_hung_run_is_stopped_and_reported_and_leaves_nothing_behind(tmp_path, 
     assert json.loads((spec.out / "runner.json").read_text())["status"] == hang
     assert lines[-1].startswith(f"seed 0 control: {hang} in")
     assert all(code is not None for code in record["exit_codes"].values())
+
+
+def test_a_report_rebuilt_alone_covers_the_seeds_whose_runs_are_there(tmp_path):
+    """--report-only without --seeds: the seeds of the run directories in DIR, not the file's."""
+    for name in ("seed-0", "seed-2", "seed-10", "seed-x", "notes"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "seed-3").write_text("a file, not a run directory")
+    assert seeds_in(tmp_path) == (0, 2, 10)
+    with pytest.raises(ValueError, match="no seed-<s> run directories"):
+        seeds_in(tmp_path / "notes")
