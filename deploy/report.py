@@ -527,12 +527,16 @@ def _versions() -> dict[str, str | None]:
 
 def git_revision(folder: Path) -> dict[str, Any] | None:
     """The commit of the git checkout holding ``folder`` and whether tracked files were changed, or None
-    when it is not in a checkout (or git is missing)."""
+    when it is not in a checkout (or git is missing). Read only: ``git status`` would otherwise refresh
+    the checkout's index as it goes."""
 
     def git(*argv: str) -> str | None:
         try:
             done = subprocess.run(
-                ["git", "-C", str(folder), *argv], capture_output=True, text=True, timeout=10
+                ["git", "--no-optional-locks", "-C", str(folder), *argv],
+                capture_output=True,
+                text=True,
+                timeout=10,
             )
         except (OSError, subprocess.TimeoutExpired):
             return None
