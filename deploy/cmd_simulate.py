@@ -37,7 +37,7 @@ def add_parsers(subparsers: Any) -> None:
         "simulate",
         help="run the reference simulator on one scenario",
         description="Run the centralised reference simulator and write a run directory: metrics.json, "
-        "trajectory.npz, scenario.json and trajectories.png.",
+        "trajectory.npz, scenario.json, trajectories.png and run.mcap.",
     )
     add_scenario_arguments(simulate)
     simulate.add_argument(
