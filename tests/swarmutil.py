@@ -98,6 +98,14 @@ def reference_trajectory(case: str, overrides: dict, out: Path) -> dict[str, np.
     return trajectory(out)
 
 
+def assert_same_arrays(got: dict[str, np.ndarray], expected: dict[str, np.ndarray], leave_out=()) -> None:
+    """Every array of ``expected`` (a reference's ``trajectory``) but those named in ``leave_out`` is in
+    ``got`` and equal to it bit for bit (nan where the reference has nan)."""
+    for name, values in expected.items():
+        if name not in leave_out:
+            assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+
+
 def alive(pid: int) -> bool:
     """Whether process ``pid`` exists and is not a zombie."""
     try:

@@ -5,16 +5,14 @@ a run with the project's robots; each run equals the reference simulator's."""
 
 from __future__ import annotations
 
-import contextlib
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from netutil import endpoint, free_port, unique_run_id
-from swarmutil import reference_trajectory, trajectory, world_json
+from swarmutil import assert_same_arrays, reference_trajectory, trajectory, world_json
 
 from nsb_swarm.deploy.launch import interrupt
 
@@ -28,23 +26,25 @@ TOLERANT = ["--lease", "5"]
 """A starved process must not drop out of the swarm, which would (rightly) change the run."""
 
 
-@contextlib.contextmanager
-def processes(logs: Path) -> Iterator[list[subprocess.Popen]]:
-    """A list to start processes into (stderr to ``logs``/<k>.log); on the way out, however the test
-    ends, each one still running is interrupted like Ctrl-C, then killed."""
+def run_to_the_end(logs: Path, argvs: list[list[str]], timeout_s: float = 200.0) -> dict[str, str]:
+    """Start every command (stderr to ``logs``/<k>.log), wait for all and check each exited with 0;
+    returns what each wrote on stderr. However the test ends, a process still running is interrupted
+    like Ctrl-C, then killed."""
     logs.mkdir()
     started: list[subprocess.Popen] = []
     try:
-        yield started
+        for k, argv in enumerate(argvs):
+            with open(logs / f"{k}.log", "w") as log:
+                started.append(
+                    subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log)
+                )
+        codes = [process.wait(timeout=timeout_s) for process in started]
     finally:
         for process in started:
             interrupt(process, grace_s=10.0)
-
-
-def _start(started: list[subprocess.Popen], logs: Path, argv: list[str]) -> None:
-    with open(logs / f"{len(started)}.log", "w") as log:
-        process = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log)
-    started.append(process)
+    stderr = {path.name: path.read_text() for path in sorted(logs.iterdir())}
+    assert codes == [0] * len(argvs), {name: text[-2000:] for name, text in stderr.items()}
+    return stderr
 
 
 def _cli(*args: str) -> list[str]:
@@ -81,19 +81,13 @@ def test_a_robot_written_from_the_spec_alone_takes_part_and_the_run_equals_the_r
     run, port, out = unique_run_id("conf"), free_port(), tmp_path / "run"
     world = _cli("world", "--case", "a", *_sets(), "--run", run, "--listen", endpoint(port))
     world += ["--out", str(out), *TOLERANT, "--deadline", "10"]
-    logs = tmp_path / "logs"
-    with processes(logs) as started:
-        _start(started, logs, world)
-        for i in range(ROBOTS):
-            _start(started, logs, _robot_argv(i, i in foreign, run, port))
-        codes = [process.wait(timeout=200) for process in started]
-    stderr = {path.name: path.read_text()[-2000:] for path in sorted(logs.iterdir())}
-    assert codes == [0] * (ROBOTS + 1), stderr
+    run_to_the_end(
+        tmp_path / "logs", [world, *(_robot_argv(i, i in foreign, run, port) for i in range(ROBOTS))]
+    )
 
     expected, got = reference_trajectory("a", SETTINGS, tmp_path / "reference"), trajectory(out)
     assert {"positions", "velocities", "active", "V", "sigma_o"} <= expected.keys()
-    for name, values in expected.items():
-        assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+    assert_same_arrays(got, expected)
 
     network = world_json(out)
     assert network["deadline_misses"] == 0
@@ -110,14 +104,8 @@ def test_a_realtime_robot_written_from_the_spec_alone_takes_part_in_a_realtime_r
     run, port, out = unique_run_id("confrt"), free_port(), tmp_path / "run"
     world = _cli("world", "--case", "a", *_sets(), "--run", run, "--listen", endpoint(port))
     world += ["--out", str(out), *TOLERANT, "--clock", "realtime", "--realtime-factor", "4"]
-    logs = tmp_path / "logs"
-    with processes(logs) as started:
-        _start(started, logs, world)
-        for i in range(ROBOTS):
-            _start(started, logs, _robot_argv(i, i in (0, 2, 4), run, port, clock="realtime"))
-        codes = [process.wait(timeout=200) for process in started]
-    stderr = {path.name: path.read_text()[-2000:] for path in sorted(logs.iterdir())}
-    assert codes == [0] * (ROBOTS + 1), stderr
+    robots = [_robot_argv(i, i in (0, 2, 4), run, port, clock="realtime") for i in range(ROBOTS)]
+    run_to_the_end(tmp_path / "logs", [world, *robots])
 
     expected, got = reference_trajectory("a", SETTINGS, tmp_path / "reference"), trajectory(out)
     assert np.array_equal(got["velocities"][0], expected["velocities"][0])
@@ -140,14 +128,9 @@ def test_a_world_written_from_the_spec_alone_plays_the_reference_run_with_the_pr
     run, port, out = unique_run_id("confw"), free_port(), tmp_path / "run.npz"
     world = [sys.executable, str(FOREIGN_WORLD), "--case", case, *_sets(settings), "--run", run]
     world += ["--listen", endpoint(port), "--out", str(out), *TOLERANT, "--deadline", "10"]
-    logs = tmp_path / "logs"
-    with processes(logs) as started:
-        _start(started, logs, world)
-        for i in range(ROBOTS):
-            _start(started, logs, _robot_argv(i, False, run, port))
-        codes = [process.wait(timeout=200) for process in started]
-    stderr = {path.name: path.read_text() for path in sorted(logs.iterdir())}
-    assert codes == [0] * (ROBOTS + 1), stderr
+    stderr = run_to_the_end(
+        tmp_path / "logs", [world, *(_robot_argv(i, False, run, port) for i in range(ROBOTS))]
+    )
     assert not [name for name, text in stderr.items() if "invalid" in text], stderr  # robots warn on any
 
     expected = reference_trajectory(case, settings, tmp_path / "reference")

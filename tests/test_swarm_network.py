@@ -14,6 +14,7 @@ import pytest
 import zenoh
 from swarmutil import (
     alive,
+    assert_same_arrays,
     finish,
     launch_argv,
     launched,
@@ -43,6 +44,16 @@ def _overrides(settings: list[str]) -> dict:
     from nsb_swarm.deploy.scenario_args import parse_setting
 
     return dict(parse_setting(s) for s in settings)
+
+
+def _launched_and_reference(tmp_path, settings: list[str], timeout_s: float) -> tuple[dict, dict]:
+    """Launch case a with ``settings`` into tmp_path/run, wait for it to succeed, and return its
+    trajectory arrays and the reference simulator's (written to tmp_path/reference)."""
+    out = tmp_path / "run"
+    with launched(launch_argv(out, "a", settings, TOLERANT)) as proc:
+        code, err = finish(proc, timeout_s)
+    assert code == 0, err
+    return trajectory(out), reference_trajectory("a", _overrides(settings), tmp_path / "reference")
 
 
 @pytest.mark.timeout(420)
@@ -262,14 +273,8 @@ def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path
     """Every array of the run is the reference's but the one PROTOCOL.md names: the swarm task of a robot
     with nobody within reach is inactive (it hears no robot; the reference's hears all, at mu = 0)."""
     settings = [*COMPACT, "run.horizon=30.0"]
-    out = tmp_path / "run"
-    with launched(launch_argv(out, "a", settings, TOLERANT)) as proc:
-        code, err = finish(proc, 280)
-    assert code == 0, err
-    got, expected = trajectory(out), reference_trajectory("a", _overrides(settings), tmp_path / "reference")
-    for name, values in expected.items():
-        if name != "active":
-            assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
+    got, expected = _launched_and_reference(tmp_path, settings, timeout_s=280)
+    assert_same_arrays(got, expected, leave_out=["active"])
     positions = expected["positions"][:-1]  # those the commands of each tick were computed from
     gaps = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=-1)
     reach = interaction_reach(load_case("a", overrides=_overrides(settings)))
@@ -277,7 +282,7 @@ def test_compact_support_neighbourhoods_are_exact_and_carry_fewer_poses(tmp_path
     active = expected["active"].copy()
     active[..., list(expected["tasks"]).index("swarm")] &= ~alone
     assert np.array_equal(got["active"], active)
-    world = world_json(out)
+    world = world_json(tmp_path / "run")
     heard = sum(counters["pose.received"] for counters in world["robots"].values())
     all_to_all = 300 * 21 * 20
     assert heard < 0.8 * all_to_all, heard
@@ -299,14 +304,9 @@ damped least squares, a mu other than the fuzzy one, and a compact mu whose stac
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_options_of_the_controller_run_distributed_exactly_as_in_the_reference(tmp_path, variant):
     settings = [*VARIANTS[variant], "robots.count=6", "run.horizon=15.0"]
-    out = tmp_path / "run"
-    with launched(launch_argv(out, "a", settings, TOLERANT)) as proc:
-        code, err = finish(proc, 150)
-    assert code == 0, err
-    got, expected = trajectory(out), reference_trajectory("a", _overrides(settings), tmp_path / "reference")
-    for name, values in expected.items():
-        assert np.array_equal(got[name], values, equal_nan=values.dtype.kind == "f"), name
-    assert world_json(out)["deadline_misses"] == 0
+    got, expected = _launched_and_reference(tmp_path, settings, timeout_s=150)
+    assert_same_arrays(got, expected)
+    assert world_json(tmp_path / "run")["deadline_misses"] == 0
 
 
 @pytest.mark.timeout(240)
