@@ -571,6 +571,45 @@ async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_res
     assert rejoined.size and rejoined.max() > back, "robot 0, started again, never commanded again"
 
 
+class CommandsWithheld(TransportWrapper):
+    """A robot's transport that sends no command from tick ``tick`` on; its token stays."""
+
+    def __init__(self, inner, tick: int) -> None:
+        super().__init__(inner)
+        self.tick = tick
+
+    def put(self, key, payload, stream):
+        if stream != "command" or decode(payload).tick < self.tick:
+            self.inner.put(key, payload, stream)
+
+
+async def test_a_world_stopped_while_it_waits_for_commands_does_not_play_that_tick():
+    """A stop (Ctrl-C, SIGTERM) during a lockstep tick whose commands are not all in ends the run before
+    that tick: the old world integrated it, holding still the robots not heard yet and counting each as a
+    deadline miss (a whole swarm's worth when the signal came early in the tick)."""
+    harness = Harness(scenario(horizon=6.0))
+    stuck, asked = 20, []
+    made = harness.transport
+
+    def transport(robot_id, faulty):
+        inner = made(robot_id, faulty)
+        return CommandsWithheld(inner, stuck) if robot_id == 0 else inner
+
+    harness.transport = transport
+
+    def nemesis(tick: int, t: float) -> None:
+        if tick == stuck and not asked:
+            asked.append(tick)
+            asyncio.get_running_loop().call_later(0.2, world.request_stop, "SIGINT")
+
+    world = harness.world(tick_listeners=[nemesis])
+    result = await harness.play(world)
+    assert result.stop_reason == "SIGINT"
+    assert result.run.steps == stuck
+    assert len(result.run.positions) == stuck + 1
+    assert not result.run.extras["deadline_miss"].any()
+
+
 class Crashable(TransportWrapper):
     """A transport that can die on the spot: its tokens vanish and everything it sends goes nowhere."""
 

@@ -267,7 +267,8 @@ class WorldNode:
         self.stop_reason = ""
 
     def request_stop(self, reason: str) -> None:
-        """End the run after the current tick (from a signal handler, say); the run so far is kept."""
+        """End the run (from a signal handler, say); the run so far is kept. A lockstep tick still waiting
+        for commands is not played: its robots neither moved nor missed a deadline."""
         self.stop_reason = self.stop_reason or reason
         self.events.push(None)  # wakes a wait for commands
 
@@ -611,6 +612,8 @@ class WorldNode:
                 retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s, backoff)
             await self._pump(min(deadline, retry) - loop.time(), commands=int(waiting.sum()))
             waiting = self._waiting_for()
+        if waiting.any() and self.stop_reason:
+            return  # stopped while the tick was under way: it is not played, and nobody missed it
         self._integrate(zero_order_hold=False)
         self._progress()
         if not resent and awaited:  # the usual tick, so that re-sends start when a tick is late
