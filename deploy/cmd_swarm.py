@@ -448,22 +448,38 @@ def _raise_terminated(signum: int, frame) -> None:
     raise _TerminatedError
 
 
+def _signal_of(stop: BaseException) -> signal.Signals:
+    return signal.SIGTERM if isinstance(stop, _TerminatedError) else signal.SIGINT
+
+
 def _supervise(swarm, world) -> int:
     """Watch the children until the world ends; Ctrl-C (SIGINT) or SIGTERM lets the world write what it
-    has, then stops all, and the launcher exits once they have."""
+    has, then stops all, and the launcher exits once they have. A second one kills every child at once
+    (the run directory may then lack the world's files) and exits with 128 + its number."""
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        while world.process.is_alive():
-            swarm.report_deaths()
-            world.process.join(0.2)
-    except (KeyboardInterrupt, _TerminatedError) as stop:
-        signum = signal.SIGTERM if isinstance(stop, _TerminatedError) else signal.SIGINT
-        print(f"{after_status(sys.stderr)}launcher: {signum.name}, stopping the swarm", file=sys.stderr)
-        # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher alone
-        # only the launcher: pass it on, so that the world writes the run so far and stops the robots.
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(world.pid, signum)
-        world.process.join(30.0)
+        try:
+            while world.process.is_alive():
+                swarm.report_deaths()
+                world.process.join(0.2)
+        except (KeyboardInterrupt, _TerminatedError) as stop:
+            signum = _signal_of(stop)
+            text = f"launcher: {signum.name}, stopping the swarm (once more to kill it at once)"
+            print(f"{after_status(sys.stderr)}{text}", file=sys.stderr)
+            # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher
+            # alone only the launcher: pass it on, so that the world writes the run so far and stops the
+            # robots.
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(world.pid, signum)
+            world.process.join(30.0)
+    except (KeyboardInterrupt, _TerminatedError) as again:
+        signum = _signal_of(again)
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a third one must not interrupt the killing
+            signal.signal(sig, signal.SIG_IGN)
+        text = f"launcher: {signum.name} again, killing the swarm; the run directory may be incomplete"
+        print(f"{after_status(sys.stderr)}{text}", file=sys.stderr)
+        swarm.stop(grace_s=0.0)
+        return 128 + signum
     finally:
         signal.signal(signal.SIGTERM, previous)
     swarm.report_deaths()

@@ -140,6 +140,23 @@ def test_a_sigint_or_sigterm_stops_the_swarm_and_writes_the_run_so_far(tmp_path,
 
 
 @pytest.mark.timeout(120)
+def test_a_second_sigint_kills_the_swarm_at_once_without_a_traceback(tmp_path):
+    """An impatient second Ctrl-C while the world writes the run: every child is killed, the launcher
+    says so and exits with 130 (it used to die with two tracebacks)."""
+    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        code, err = finish(proc, 20)
+    assert code == 128 + signal.SIGINT, err
+    assert "launcher: SIGINT again, killing the swarm" in err
+    assert "Traceback" not in err
+    assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+
+
+@pytest.mark.timeout(120)
 def test_a_launcher_killed_outright_takes_its_swarm_with_it(tmp_path):
     with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
