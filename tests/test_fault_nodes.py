@@ -399,19 +399,44 @@ async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(wr
     assert plausible(np.array([-9.9e8, 9.9e8])) and not plausible(np.array([0.0, -POSITION_BOUND_M]))
 
 
+def forged_command(robot_id: int, tick: int) -> Command:
+    return Command(
+        robot_id, tick, [1.0, 0.0], [True, True, True], 0.0, 1.0, False, False, 3, 0.0, False, None, 0.0
+    )
+
+
 async def test_a_command_on_another_robots_key_is_invalid_and_one_for_an_old_tick_is_dropped():
     """PROTOCOL.md: a robot_id other than the key's is invalid (class robot_id), a valid message for a
     tick already done is dropped; neither harms the run."""
     sc = scenario(horizon=2.0)
-
-    def command(tick: int) -> Command:
-        return Command(
-            0, tick, [1.0, 0.0], [True, True, True], 0.0, 1.0, False, False, 3, 0.0, False, None, 0.0
-        )
-
-    forgeries = [(KEYS.command(1), command(10), "command"), (KEYS.command(0), command(3), "command")]
+    forgeries = [
+        (KEYS.command(1), forged_command(0, 10), "command"),
+        (KEYS.command(0), forged_command(0, 3), "command"),
+    ]
     result = await play_with_forgeries(sc, forgeries)
     assert (result.stats["command"]["invalid"], result.stats["command"]["dropped"]) == (1, 1)
+
+
+async def test_a_lockstep_command_for_a_tick_gone_by_is_dropped_when_the_world_holds_none():
+    """The world forgets a robot's command when its token goes; one for a played tick arriving after
+    that (a late copy from before a crash) was kept, never applied and counted nowhere."""
+    harness = Harness(scenario(horizon=2.0))
+    forger = MemoryTransport(harness.bus)
+    gone, late, sent = 5, 10, []
+
+    def nemesis(tick: int, t: float) -> None:
+        if tick == gone and 3 in harness.robots:
+            harness.kill_robot(3)
+        elif tick == late and not sent:  # once: a re-sent tick calls the listeners again
+            sent.append(tick)
+            forger.put(KEYS.command(3), encode(forged_command(3, late - 2)), "command")
+
+    world = harness.world(tick_listeners=[nemesis])
+    try:
+        result = await harness.play(world)
+    finally:
+        forger.close()
+    assert result.stats["command"]["dropped"] == 1
 
 
 async def test_a_partition_keeps_the_halves_apart_without_deadline_misses_then_heals():

@@ -371,9 +371,11 @@ class WorldNode:
             self.robot_counters[telemetry.robot_id] = dict(telemetry.fields)
 
     def _fresh(self, command: Command) -> bool:
-        """A command for a tick not yet integrated, newer than what we hold for that robot."""
+        """A command newer than what we hold for that robot, for the tick under way (lockstep) or one not
+        yet integrated (realtime: the newest applies until a newer comes)."""
         held = self.commands.get(command.robot_id)
-        return command.tick <= self.tick and (held is None or command.tick > held.tick)
+        oldest = self.tick if self.options.mode == "lockstep" else 0
+        return oldest <= command.tick <= self.tick and (held is None or command.tick > held.tick)
 
     def _membership(self, event: LivelinessEvent) -> None:
         robot = self.robot_of(event.key)
