@@ -51,10 +51,12 @@ from nsb_swarm.protocol.messages import (
     Command,
     Control,
     Pose,
+    ProtocolError,
     SensedState,
     Telemetry,
     decode_scenario,
     encode,
+    plausible_surroundings,
     plausible_xy,
     pose_fields,
 )
@@ -509,6 +511,11 @@ class RobotNode:
         state = self._decode_timed("state", item, SensedState, self.i)
         if state is None:
             return
+        if not plausible_surroundings(state):
+            self.stats["state"].refuse(
+                RANGE_CHECK, f"a state on {item.key} with a point beyond {POSITION_BOUND_M} m"
+            )
+            return
         if self.state is None or state.tick > self.state.tick:
             if self.state is not None and self.state is not self.taken:
                 self.stats["state"].dropped += 1  # superseded before the robot took it up (realtime)
@@ -574,8 +581,7 @@ class RobotNode:
                 # In realtime too, the first tick of a world is a barrier: its command uses every
                 # neighbour's pose of that tick, and the world's clock starts once the swarm is there.
                 await self._await_poses(state, asked=added)
-            if self.epoch == epoch:  # else the world went and came back meanwhile: start over
-                self._send_command(state)
+            if self.epoch == epoch and self._send_command(state):  # else the world came back: start over
                 self.done = state.tick
                 self.commanding.set()
                 # The next tick's message faults go in force now: in lockstep every robot has switched
@@ -646,7 +652,10 @@ class RobotNode:
         self.transport.put(self.keys.pose(self.i), self.last_pose, "pose")
         self.stats["pose"].sent += 1
 
-    def _send_command(self, state: SensedState) -> None:
+    def _send_command(self, state: SensedState) -> bool:
+        """Compute and send the command answering ``state``; False if the control law's answer is not a
+        valid command (numbers that overflowed: the state was damage that passed every check), in which
+        case the state is refused as invalid and the world's next copy of it is taken up instead."""
         used = state.neighbours[self.table.ticks[state.neighbours] >= 0]
         known = np.zeros(self.n, dtype=bool)
         known[used] = True
@@ -656,7 +665,16 @@ class RobotNode:
         out = robot_velocity(self.i, positions, known, state.obstacles, state.d_o, state.goal, params)
         age = max_age(self.table, used, state, in_ticks=self.options.mode == "lockstep")
         velocity = self.alterations.commanded(out.u[0])
-        command = command_from(self.i, state, out, int(used.size), age, velocity)
+        try:
+            command = command_from(self.i, state, out, int(used.size), age, velocity)
+        except ProtocolError as error:
+            self.stats["state"].refuse(
+                RANGE_CHECK, f"the command for state {state.tick} would be invalid: {error}"
+            )
+            if self.state is state:
+                self.state = None
+            return False
         self.last_command = encode(command)
         self.transport.put(self.keys.command(self.i), self.last_command, "command")
         self.stats["command"].sent += 1
+        return True

@@ -319,6 +319,12 @@ def plausible_xy(x: float, y: float) -> bool:
     return abs(x) < POSITION_BOUND_M and abs(y) < POSITION_BOUND_M
 
 
+def plausible_surroundings(state: SensedState) -> bool:
+    """Whether a state's obstacle centres, safety distances and goal are all within ``POSITION_BOUND_M``
+    (on each axis): beyond it they can only be damage, and the control law acting on them overflows."""
+    return all(np.all(np.abs(a) < POSITION_BOUND_M) for a in (state.obstacles, state.d_o, state.goal))
+
+
 def encode(msg: Message) -> bytes:
     """Serialise a message to its msgpack map (see PROTOCOL.md)."""
     data: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": msg.TYPE}

@@ -383,6 +383,51 @@ async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_
     assert not on_the_clock(101, 10.0, 0.1)
 
 
+@pytest.mark.parametrize("damage", ["obstacle", "goal", "d_o"])
+async def test_a_state_with_any_point_beyond_any_arena_is_refused_and_the_robot_lives_on(damage):
+    """Damage in a state's obstacles, goal or safety distances that still decodes as a huge finite number
+    made the control law overflow, and the robot died building a command of infinities (three robots of
+    nine in a corrupt-states experiment). Such a state is refused (class range); the world's next copy
+    is taken up, and the run is the reference's."""
+    sc = scenario(horizon=2.0)
+    huge = {
+        "obstacle": ([[1e200, 0.0]], [1.0]),
+        "goal": ([[0.0, 0.0]], [1.0]),
+        "d_o": ([[0.0, 0.0]], [1e300]),
+    }
+    obstacles, d_o = huge[damage]
+    goal = np.array([1e200, 0.0]) if damage == "goal" else sc.goal
+    state = SensedState(
+        10, 1.0, 2, sc.initial_positions[2], np.array(obstacles), np.array(d_o), goal, np.array([0, 1, 3])
+    )
+    result = await play_with_forgeries(sc, [(KEYS.state(2), state, "state")])
+    assert result.robot_counters[2]["state.invalid"] == 1
+
+
+async def test_a_control_law_answer_that_is_no_valid_command_costs_a_retry_not_the_robot(monkeypatch):
+    """Should damage pass every check and still make the control law overflow, the robot refuses that
+    state (class range) instead of dying on the command it cannot build, and answers the world's next copy."""
+    import dataclasses
+
+    import nsb_swarm.agent.node as node
+
+    law, spoilt = node.robot_velocity, []
+
+    def overflowing(i, *args):
+        out = law(i, *args)
+        if i == 2 and len(spoilt) < 1:
+            spoilt.append(i)
+            return dataclasses.replace(out, u=np.full_like(out.u, np.inf), V=np.full_like(out.V, np.inf))
+        return out
+
+    monkeypatch.setattr(node, "robot_velocity", overflowing)
+    sc = scenario(horizon=2.0)
+    result = await Harness(sc).play()
+    assert spoilt and result.robot_counters[2]["state.invalid"] == 1
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    assert not result.run.extras["deadline_miss"].any()
+
+
 @WRITERS
 async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(writer):
     """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
