@@ -133,7 +133,7 @@ def summary(report: dict[str, Any], out: str, elapsed_s: float) -> str:
     for invariant, row in total["invariants"].items():
         need = "required" if row["expected"] else "not required"
         lines.append(
-            f"  {invariant:8s} {row['passed']}/{n} passed ({need}); control runs {row['control_passed']}/{n}"
+            f"  {invariant:9s} {row['passed']}/{n} passed ({need}); control runs {row['control_passed']}/{n}"
         )
     for key, stats in total["detection"].items():
         if stats["n"]:

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
 from collections.abc import Mapping, Sequence
@@ -362,8 +363,34 @@ def data(got: RunData, steps: int, alive: Sequence[int]) -> dict[str, Any]:
     }
 
 
+def processes(runner: Mapping[str, Any]) -> dict[str, Any]:
+    """Every process ended with exit code 0 unless the nemesis sent it the signal it died of: a robot or
+    world that died of anything else (bad input it did not survive, say) is a defect the run exposed.
+    A process the runner replaced keeps its name with `` (ended k)`` appended."""
+    signalled: dict[str, set[int]] = {}
+    for action in runner.get("nemesis", {}).get("applied", []):
+        if action.get("signal"):
+            names = ["world"] if action.get("world") else [f"robot {i}" for i in action.get("robot_ids", [])]
+            for name in names:
+                signalled.setdefault(name, set()).add(-int(signal.Signals[action["signal"]]))
+    codes = runner.get("exit_codes")
+    unexpected = {
+        name: code
+        for name, code in (codes or {}).items()
+        if code != 0 and code not in signalled.get(name.split(" (ended ")[0], ())
+    }
+    return {
+        "verdict": "pass" if codes and not unexpected else "fail",
+        "unexpected_exits": unexpected if codes else "no exit codes recorded",
+    }
+
+
+INVARIANTS = ("safety", "liveness", "data", "processes")
+"""The verdicts of a run; ``processes`` is always required."""
+
+
 def invariants(got: RunData, steps: int, expect: Mapping[str, bool]) -> dict[str, Any]:
-    """The three verdicts of a run, each with ``expected`` (whether the experiment requires it)."""
+    """The verdicts of a run (``INVARIANTS``), each with ``expected`` (whether it is required)."""
     if got.run is None:
         missing = {"verdict": "fail", "reason": "the world wrote no run directory"}
         found = {"safety": dict(missing), "liveness": dict(missing), "data": data(got, steps, [])}
@@ -374,8 +401,9 @@ def invariants(got: RunData, steps: int, expect: Mapping[str, bool]) -> dict[str
             "liveness": liveness(got.run),
             "data": data(got, steps, survivors(got.run)),
         }
+    found["processes"] = processes(got.runner)
     for name, verdict in found.items():
-        verdict["expected"] = bool(expect.get(name, False))
+        verdict["expected"] = name == "processes" or bool(expect.get(name, False))
     return found
 
 
@@ -477,7 +505,7 @@ def aggregate(seeds: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     rejoin latencies, the time a crashed world took to resume, recovery."""
     n = len(seeds)
     table = {}
-    for name in ("safety", "liveness", "data"):
+    for name in INVARIANTS:
         passed = sum(s["invariants"][name]["verdict"] == "pass" for s in seeds)
         control = sum(s["control_invariants"][name]["verdict"] == "pass" for s in seeds)
         expected = bool(seeds and seeds[0]["invariants"][name]["expected"])

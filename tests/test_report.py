@@ -13,6 +13,7 @@ from matplotlib.image import imread
 
 from nsb_swarm.deploy.report import (
     FIGURE_PANELS,
+    INVARIANTS,
     RECOVERY_ABSOLUTE_M,
     RunData,
     aggregate,
@@ -23,6 +24,7 @@ from nsb_swarm.deploy.report import (
     invariants,
     liveness,
     not_run_report,
+    processes,
     recovery,
     robot_latency,
     safety,
@@ -254,9 +256,23 @@ def test_a_run_without_a_run_directory_fails_every_invariant():
         "safety": "fail",
         "liveness": "fail",
         "data": "fail",
+        "processes": "fail",
     }
     assert got["safety"]["reason"] == "the world wrote no run directory"
-    assert [got[name]["expected"] for name in ("safety", "liveness", "data")] == [True, False, True]
+    assert [got[name]["expected"] for name in INVARIANTS] == [True, False, True, True]
+
+
+def test_a_process_that_died_of_anything_but_the_nemesis_fails_the_processes_verdict():
+    killed = {"fault": "crash", "signal": "SIGKILL", "robot_ids": [2], "world": False}
+    world_killed = {"fault": "world_crash", "signal": "SIGKILL", "world": True}
+    runner = {
+        "nemesis": {"applied": [killed, world_killed]},
+        "exit_codes": {"world (ended 1)": -9, "world": 0, "robot 0": 0, "robot 1": 0, "robot 2": -9},
+    }
+    assert processes(runner) == {"verdict": "pass", "unexpected_exits": {}}
+    runner["exit_codes"] |= {"robot 1": 1, "robot 0": -9}  # a traceback; a SIGKILL nobody sent
+    assert processes(runner) == {"verdict": "fail", "unexpected_exits": {"robot 0": -9, "robot 1": 1}}
+    assert processes({})["verdict"] == "fail"
 
 
 def test_stream_totals_sum_the_robots_counters_per_stream():
@@ -267,11 +283,12 @@ def test_stream_totals_sum_the_robots_counters_per_stream():
 # --- aggregate ---------------------------------------------------------------------------------------
 
 
-def seed_result(safe: str, live: str, recovery_s, world_s) -> dict:
+def seed_result(safe: str, live: str, recovery_s, world_s, exits: str = "pass") -> dict:
     verdicts = {
         "safety": {"verdict": safe, "expected": True},
         "liveness": {"verdict": live, "expected": True},
         "data": {"verdict": "pass", "expected": False},
+        "processes": {"verdict": exits, "expected": True},
     }
     robots = [{"world_s": world_s, "peers_ticks": 2, "peers_s": 0.05}]
     return {
@@ -297,6 +314,7 @@ def test_aggregate_rates_over_seeds():
         "recovery_s": {"n": 1, "mean": 2.0, "median": 2.0, "max": 2.0},
     }
     assert aggregate([seed_result("pass", "pass", 1.0, 0.01)])["all_expected_hold"]
+    assert not aggregate([seed_result("pass", "pass", 1.0, 0.01, exits="fail")])["all_expected_hold"]
 
 
 # --- provenance and the not-run report ---------------------------------------------------------------
