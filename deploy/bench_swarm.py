@@ -37,6 +37,7 @@ from nsb_swarm.deploy.launch import (
     timing_for,
     topology_for,
 )
+from nsb_swarm.protocol.config import counting_from
 
 DEFAULT_SIZES = (21, 41, 100)
 HELP = "lockstep ticks per second of the distributed swarm against a raw Zenoh baseline"
@@ -729,15 +730,6 @@ def _compact_row(n: int, row: dict) -> str:
     )
 
 
-def _positive(text: str) -> int:
-    import argparse
-
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def add_arguments(parser) -> None:
     """Flags of ``bench swarm``."""
     parser.add_argument(
@@ -764,7 +756,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--rounds",
-        type=_positive,
+        type=counting_from(1),
         default=3,
         metavar="R",
         help="rounds per size (baseline, then the swarms), the figures being their medians (default 3)",

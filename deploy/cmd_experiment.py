@@ -9,6 +9,7 @@ import time
 from typing import Any
 
 from nsb_swarm.deploy.cmd_swarm import add_live_argument
+from nsb_swarm.protocol.config import positive_float
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -49,14 +50,14 @@ def add_parsers(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--lease",
-        type=float,
+        type=positive_float,
         default=1.5,
         metavar="S",
         help="Zenoh transport lease of every process: a paused process is noticed after it, s (default 1.5)",
     )
     parser.add_argument(
         "--deadline",
-        type=float,
+        type=positive_float,
         default=2.0,
         metavar="S",
         help="lockstep: the world's longest wait for the commands of one tick, s (default 2); a lost "
@@ -64,14 +65,14 @@ def add_parsers(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--stall",
-        type=float,
+        type=positive_float,
         default=60.0,
         metavar="S",
         help="stop a run whose world reports no new tick for this long and report it stalled, s (default 60)",
     )
     parser.add_argument(
         "--timeout",
-        type=float,
+        type=positive_float,
         metavar="S",
         help="stop a run that takes longer than this and report it timed out, s (default: no limit)",
     )

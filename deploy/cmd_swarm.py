@@ -21,6 +21,7 @@ from nsb_swarm.deploy.launch import (
 )
 from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
+from nsb_swarm.protocol.config import counting_from, positive_float
 from nsb_swarm.world.progress import after_status
 
 CLOCKS = ("lockstep", "realtime")
@@ -32,10 +33,13 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--run",
         required=True,
+        type=key_chunk,
         metavar="RUN_ID",
         help="the run id: a key chunk shared by the world and its robots, so that runs never hear each other",
     )
-    parser.add_argument("--prefix", default="nsb", help="first chunk of every key (default: nsb)")
+    parser.add_argument(
+        "--prefix", default="nsb", type=key_chunk, help="first chunk of every key (default: nsb)"
+    )
     parser.add_argument(
         "--clock",
         choices=CLOCKS,
@@ -69,24 +73,24 @@ def add_parsers(subparsers: Any) -> None:
         "neighbours and sends its NSB velocity every tick. Exits when the world stops the swarm, on "
         "SIGTERM/SIGINT, or when the world has been gone for --world-timeout seconds.",
     )
-    agent.add_argument("--id", type=int, required=True, metavar="I", help="robot id, 0 <= I < N")
+    agent.add_argument("--id", type=counting_from(0), required=True, metavar="I", help="robot id, 0 <= I < N")
     agent.add_argument(
         "--pose-deadline",
-        type=float,
+        type=positive_float,
         default=2.0,
         metavar="S",
         help="lockstep: longest wait for the neighbours' poses of a tick, s (default 2)",
     )
     agent.add_argument(
         "--startup-timeout",
-        type=float,
+        type=positive_float,
         default=30.0,
         metavar="S",
         help="longest wait for the world's scenario, s (default 30)",
     )
     agent.add_argument(
         "--world-timeout",
-        type=float,
+        type=positive_float,
         default=30.0,
         metavar="S",
         help="give up this long after the world has gone, s (default 30)",
@@ -167,19 +171,21 @@ def add_parsers(subparsers: Any) -> None:
     )
     launch.add_argument(
         "--lease",
-        type=float,
+        type=positive_float,
         metavar="S",
         help="Zenoh transport lease of every process: a hung process is noticed after it, s "
         f"({_by_size('lease_s')})",
     )
     launch.add_argument(
         "--pose-deadline",
-        type=float,
+        type=positive_float,
         metavar="S",
         help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s "
         f"({_by_size('deadline_s')})",
     )
-    launch.add_argument("--run", metavar="RUN_ID", help="run id (default: a fresh random one)")
+    launch.add_argument(
+        "--run", type=key_chunk, metavar="RUN_ID", help="run id (default: a fresh random one)"
+    )
     add_event_loop_argument(launch)
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     add_live_argument(launch)
@@ -191,7 +197,7 @@ def add_live_argument(parser: argparse.ArgumentParser, what: str = "the running 
     """``--live [PORT]``: serve ``what`` to Foxglove over WebSocket on 127.0.0.1 (default port 8765)."""
     parser.add_argument(
         "--live",
-        type=int,
+        type=counting_from(1),
         nargs="?",
         const=8765,
         metavar="PORT",
@@ -216,7 +222,7 @@ def _by_size(name: str) -> str:
 def _add_retransmit(parser: argparse.ArgumentParser, what: str, by_size: bool = False) -> None:
     parser.add_argument(
         "--retransmit",
-        type=float,
+        type=positive_float,
         default=None if by_size else DEFAULT_TIMING.retransmit_s,
         metavar="S",
         help=f"lockstep: while waiting, {what} after a retry delay of twice the usual tick, at least "
@@ -227,14 +233,14 @@ def _add_retransmit(parser: argparse.ArgumentParser, what: str, by_size: bool = 
 def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str, by_size: bool = False) -> None:
     parser.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_float,
         default=30.0,
         metavar="S",
         help="longest wait for every robot to join, s (default 30)",
     )
     parser.add_argument(
         "--deadline",
-        type=float,
+        type=positive_float,
         default=None if by_size else DEFAULT_TIMING.deadline_s,
         metavar="S",
         help="lockstep: longest wait for the commands of one tick, s "
@@ -242,7 +248,7 @@ def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str, by_size:
     )
     parser.add_argument(
         "--realtime-factor",
-        type=float,
+        type=positive_float,
         default=1.0,
         metavar="F",
         help="realtime: simulated seconds per wall-clock second (default 1)",
@@ -263,6 +269,16 @@ def _logging(args: argparse.Namespace) -> None:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+
+
+def key_chunk(text: str) -> str:
+    """An argparse type: a run id or prefix that can stand as one chunk of a Zenoh key."""
+    from nsb_swarm.protocol.keys import validate_chunk
+
+    try:
+        return validate_chunk(text, "a key chunk")
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def _faults(args: argparse.Namespace):
@@ -303,7 +319,10 @@ def run_agent_command(args: argparse.Namespace) -> int:
     if schedule is not None:
         seed, events = schedule
         faults = RobotFaults(tuple(robot_events(events, args.id)), seed)
-    return run_agent(zenoh_config_from_args(args), _keys(args), options, faults, args.event_loop)
+    return _with_zenoh(
+        "agent",
+        lambda: run_agent(zenoh_config_from_args(args), _keys(args), options, faults, args.event_loop),
+    )
 
 
 def run_world_command(args: argparse.Namespace) -> int:
@@ -337,17 +356,20 @@ def run_world_command(args: argparse.Namespace) -> int:
         progress=args.progress,
     )
     out = Path(args.out) if args.out else None
-    return run_world(
-        zenoh_config_from_args(args),
-        _keys(args),
-        scenario,
-        options,
-        out,
-        args.live,
-        faults=_world_faults(schedule),
-        tick_file=Path(args.tick_file) if args.tick_file else None,
-        resume=args.resume,
-        event_loop=args.event_loop,
+    return _with_zenoh(
+        "world",
+        lambda: run_world(
+            zenoh_config_from_args(args),
+            _keys(args),
+            scenario,
+            options,
+            out,
+            args.live,
+            faults=_world_faults(schedule),
+            tick_file=Path(args.tick_file) if args.tick_file else None,
+            resume=args.resume,
+            event_loop=args.event_loop,
+        ),
     )
 
 
@@ -366,7 +388,18 @@ def run_router_command(args: argparse.Namespace) -> int:
     from nsb_swarm.deploy.processes import run_router
     from nsb_swarm.protocol.config import zenoh_config_from_args
 
-    return run_router(zenoh_config_from_args(args), args.event_loop)
+    return _with_zenoh("router", lambda: run_router(zenoh_config_from_args(args), args.event_loop))
+
+
+def _with_zenoh(command: str, run) -> int:
+    """``run()``, or exit code 2 with one line when its Zenoh configuration or session cannot be made."""
+    from nsb_swarm.protocol.config import ZenohSetupError
+
+    try:
+        return run()
+    except ZenohSetupError as error:
+        print(f"nsb-swarm {command}: {error}", file=sys.stderr)
+        return 2
 
 
 def run_launch_command(args: argparse.Namespace) -> int:
@@ -378,6 +411,10 @@ def run_launch_command(args: argparse.Namespace) -> int:
         scenario = scenario_from_args(args)
     except ScenarioError as error:
         print(f"nsb-swarm launch: {error}", file=sys.stderr)
+        return 2
+    problem = _unusable_launch(args, scenario.n_robots)
+    if problem:
+        print(f"nsb-swarm launch: {problem}", file=sys.stderr)
         return 2
     _fill_by_size(args, scenario.n_robots)
     world_args = [
@@ -406,9 +443,13 @@ def run_launch_command(args: argparse.Namespace) -> int:
     started = time.monotonic()
     extra = ["--lease", str(args.lease), "--event-loop", args.event_loop]
     with Swarm(run_id=args.run, topology=args.topology, extra=extra) as swarm:
-        if args.topology == "router":
-            swarm.start_router()
-        world = swarm.start_world(scenario_argv(args), world_args)
+        try:
+            if args.topology == "router":
+                swarm.start_router()
+            world = swarm.start_world(scenario_argv(args), world_args)
+        except RuntimeError as error:  # the child has said why
+            print(f"nsb-swarm launch: {error}", file=sys.stderr)
+            return 1
         for i in range(scenario.n_robots):
             swarm.start_agent(i, agent_args)
         swarm.write_manifest(Path(args.out) / "launch.json")
@@ -422,6 +463,33 @@ def run_launch_command(args: argparse.Namespace) -> int:
     if code == 0 and not args.quiet:
         print(f"launcher: run written to {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)
     return code
+
+
+def _unusable_launch(args: argparse.Namespace, n: int) -> str:
+    """Why ``launch`` cannot run as asked ('' if it can): ``--out`` names a file, or the faults file is
+    unusable or names robots beyond the swarm's ``n``. Process faults it holds are announced as skipped."""
+    from nsb_swarm.deploy.schedule import ScheduleError
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        return f"--out {args.out} is a file, not a directory"
+    try:
+        schedule = _faults(args)
+    except ScheduleError as error:
+        return str(error)
+    if schedule is None:
+        return ""
+    events = schedule[1]
+    beyond = sorted({i for event in events for i in event.robot_ids if i >= n})
+    if beyond:
+        return f"{args.faults}: names robot(s) {beyond}, beyond this swarm's ids 0..{n - 1}"
+    skipped = sorted({event.fault for event in events if event.category in ("process", "world", "kernel")})
+    if skipped:
+        print(
+            f"launch: {args.faults}: {', '.join(skipped)} not applied (process faults need "
+            "`nsb-swarm experiment`); message, sensing and actuation faults are",
+            file=sys.stderr,
+        )
+    return ""
 
 
 def _fill_by_size(args: argparse.Namespace, n: int) -> None:

@@ -26,6 +26,7 @@ from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
+from nsb_swarm.protocol.config import zenoh_setup_error
 from nsb_swarm.protocol.keys import Keys
 
 _LOG = logging.getLogger("nsb_swarm")
@@ -245,7 +246,11 @@ def run_world(
 
     async def main() -> int:
         with contextlib.ExitStack() as stack:
-            sinks = _sinks(stack, scenario, out_dir, live_port)
+            try:
+                sinks = _sinks(stack, scenario, out_dir, live_port)
+            except OSError as error:  # --out names a file, a directory it cannot write, a port taken
+                print(f"world: {error}", file=sys.stderr)
+                return EXIT_ERROR
             transport = stack.enter_context(_open_transport(config, options.mode, None, seed))
             node = WorldNode(transport, keys, scenario, options, sinks, faults, listeners)
             if recording is not None:
@@ -330,6 +335,16 @@ def _deadline_misses(run) -> tuple[int, int]:
     return int(missed.sum()), int(missed.any(axis=1).sum())
 
 
+def _listening(config) -> str:
+    """Where a session of ``config`` listens, as its configuration says."""
+    endpoints = json.loads(config.get_json("listen/endpoints"))
+    endpoints = endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints
+    text = f"listening on {', '.join(endpoints) or 'nothing'}"
+    if any(e.split("#")[0].split("?")[0].endswith(":0") for e in endpoints):
+        text += " (port 0: the system picks one, which nobody is told; give --listen tcp/HOST:PORT)"
+    return text
+
+
 def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
     """A Zenoh session in router mode that serves until SIGTERM or SIGINT, on ``event_loop``
     (one of ``EVENT_LOOPS``)."""
@@ -338,7 +353,12 @@ def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
     async def main() -> int:
         stop = asyncio.Event()
         _on_signals(asyncio.get_running_loop(), lambda _name: stop.set())
-        with zenoh.open(config):
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as error:
+            raise zenoh_setup_error(error, "cannot open the router's Zenoh session") from None
+        with session:
+            print(f"router: {_listening(config)}", file=sys.stderr, flush=True)
             await stop.wait()
         return EXIT_OK
 

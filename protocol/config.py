@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,11 +76,38 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(multicast_scouting=False)
     group.add_argument(
         "--lease",
-        type=float,
+        type=positive_float,
         default=DEFAULT_LEASE_S,
         metavar="SECONDS",
         help=f"transport lease: a silent peer is dropped after this long (default {DEFAULT_LEASE_S})",
     )
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number above 0 (durations, rates), else a usage error naming it."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return value
+
+
+def counting_from(low: int):
+    """An argparse type: an integer of at least ``low``, else a usage error naming it."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
 
 
 def parse_override(text: str) -> tuple[str, str]:
@@ -164,17 +192,38 @@ def zenoh_config(
     return config
 
 
+class ZenohSetupError(Exception):
+    """A Zenoh configuration or session that cannot be made as asked (a malformed endpoint or override, an
+    unreadable file, a port already taken), said in one line."""
+
+
+def zenoh_setup_error(error: Exception, what: str) -> ZenohSetupError:
+    """``error`` (Zenoh's, or a ValueError of ours) as a ``ZenohSetupError`` about ``what``, without the
+    Rust source location Zenoh appends to its messages."""
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(error))
+    return ZenohSetupError(f"{what}: {text}")
+
+
 def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The configuration described by the flags of ``add_zenoh_arguments``."""
-    return zenoh_config(
-        mode=args.mode,
-        connect=args.connect,
-        listen=args.listen,
-        config_file=args.config,
-        overrides=args.cfg,
-        multicast=args.multicast_scouting,
-        lease_s=args.lease,
-    )
+    """The configuration described by the flags of ``add_zenoh_arguments``.
+
+    Raises:
+        ZenohSetupError: a flag or file that cannot be used.
+    """
+    import zenoh
+
+    try:
+        return zenoh_config(
+            mode=args.mode,
+            connect=args.connect,
+            listen=args.listen,
+            config_file=args.config,
+            overrides=args.cfg,
+            multicast=args.multicast_scouting,
+            lease_s=args.lease,
+        )
+    except (ValueError, zenoh.ZError) as error:
+        raise zenoh_setup_error(error, "Zenoh configuration") from None
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from collections.abc import Callable
 import zenoh
 
 from nsb_swarm.protocol.bridge import call_soon_safe
-from nsb_swarm.protocol.config import StreamQoS, check_qos_mode, stream_qos
+from nsb_swarm.protocol.config import StreamQoS, check_qos_mode, stream_qos, zenoh_setup_error
 from nsb_swarm.protocol.keys import concrete_key, selector_key, validate_keyexpr
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
 
@@ -56,12 +56,15 @@ class ZenohTransport(Transport):
 
         Raises:
             ValueError: unknown ``qos_mode``.
-            zenoh.ZError: the session could not open (endpoint in use, nothing to connect to, ...).
+            ZenohSetupError: the session could not open (endpoint in use, nothing to connect to, ...).
         """
         super().__init__()
         self.qos_mode = check_qos_mode(qos_mode)
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
-        self._session = zenoh.open(config)
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError as error:
+            raise zenoh_setup_error(error, "cannot open the Zenoh session") from None
 
     @property
     def zid(self) -> str:

@@ -22,6 +22,7 @@ from nsb_swarm.protocol.config import (
     QOS,
     STREAMS,
     SWARM_SETTINGS,
+    ZenohSetupError,
     add_zenoh_arguments,
     parse_override,
     stream_qos,
@@ -346,8 +347,9 @@ def test_opening_fails_fast_with_nothing_to_connect_to():
     with pytest.raises(ValueError, match="QoS mode"):
         ZenohTransport(peer_config(), qos_mode="turbo")
     config = zenoh_config(mode="client", connect=[endpoint(free_port())])
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ZenohSetupError, match="cannot open the Zenoh session") as caught:
         ZenohTransport(config)
+    assert ".rs:" not in str(caught.value)  # Zenoh's Rust source location is left out
 
 
 # --- real processes -------------------------------------------------------------------------------

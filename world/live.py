@@ -40,8 +40,16 @@ class LiveView(SwarmPublisher):
         port: int = DEFAULT_PORT,
         max_rate_hz: float = DEFAULT_MAX_RATE_HZ,
     ) -> None:
+        """Serve on ``LIVE_HOST``:``port`` (0: any free port).
+
+        Raises:
+            OSError: the server cannot listen there (the port is taken, say).
+        """
         context = foxglove.Context()
-        self._server = foxglove.start_server(name="nsb-swarm", host=LIVE_HOST, port=port, context=context)
+        try:
+            self._server = foxglove.start_server(name="nsb-swarm", host=LIVE_HOST, port=port, context=context)
+        except RuntimeError as error:  # the SDK raises FoxgloveError as a RuntimeError
+            raise OSError(f"cannot serve the live view on {LIVE_HOST}:{port}: {error}") from None
         super().__init__(context, scenario, task_names, min_period_s=1.0 / max_rate_hz)
         self._closed = False
 
