@@ -320,6 +320,10 @@ class PoseSubscriptions:
         return added
 
 
+class NotInThisRunError(Exception):
+    """The robot's id is not one of the run's: the world's scenario has fewer robots."""
+
+
 class RobotNode:
     """One robot on the network; ``await run()`` until the world stops the swarm or the node is stopped.
 
@@ -385,6 +389,8 @@ class RobotNode:
         """Join the swarm and follow the world's ticks; returns why the node stopped."""
         self.scenario = await self._fetch_scenario()
         self.n = self.scenario.n_robots
+        if self.i >= self.n:
+            raise NotInThisRunError(f"id {self.i} is outside this run's robots 0..{self.n - 1}")
         self.table = NeighbourTable(self.n)
         self.unreachable = np.zeros(self.n, dtype=bool)
         self._arm_faults(self.scenario.dt)
@@ -425,9 +431,7 @@ class RobotNode:
                 except Exception as error:  # a foreign or broken scenario: say so, keep asking
                     _LOG.warning("robot %d: unusable scenario reply: %s", self.i, error)
             await asyncio.sleep(0.05)
-        raise TimeoutError(
-            f"robot {self.i}: no scenario on {self.keys.scenario} within {self.options.startup_timeout_s} s"
-        )
+        raise TimeoutError(f"no scenario on {self.keys.scenario} within {self.options.startup_timeout_s} s")
 
     def telemetry_fields(self) -> dict[str, float]:
         """Every counter of this robot by name: ``<stream>.<counter>`` (sent, received, invalid, dropped),

@@ -34,6 +34,7 @@ _LOG = logging.getLogger("nsb_swarm")
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_JOIN_TIMEOUT = 3
+EXIT_BAD_INPUT = 2
 
 EVENT_LOOPS = ("uvloop", "asyncio") if find_spec("uvloop") is not None else ("asyncio",)
 """The event loops a process can run on here: uvloop (libuv; installed except on Windows, and then the
@@ -85,7 +86,7 @@ def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAUL
         faults: the robot's ``agent.node.RobotFaults``, or None.
         event_loop: one of ``EVENT_LOOPS``.
     """
-    from nsb_swarm.agent.node import RobotFaults, RobotNode
+    from nsb_swarm.agent.node import NotInThisRunError, RobotFaults, RobotNode
 
     faults = faults or RobotFaults()
     seed = faults.seed if faults.message else None
@@ -100,6 +101,9 @@ def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAUL
             except TimeoutError as error:
                 print(f"robot {options.robot_id}: {error}", file=sys.stderr)
                 return EXIT_ERROR
+            except NotInThisRunError as error:
+                print(f"robot {options.robot_id}: {error}", file=sys.stderr)
+                return EXIT_BAD_INPUT
             finally:
                 trim.cancel()
             _LOG.info("robot %d stopped: %s", options.robot_id, reason)

@@ -13,7 +13,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from nsb_swarm.agent.node import AgentOptions, Alterations, RobotFaults, RobotNode, on_the_clock
+from nsb_swarm.agent.node import (
+    AgentOptions,
+    Alterations,
+    NotInThisRunError,
+    RobotFaults,
+    RobotNode,
+    on_the_clock,
+)
 from nsb_swarm.deploy.processes import TickFile, copy_recording, resume_recording
 from nsb_swarm.deploy.schedule import (
     BiasVelocityParams,
@@ -639,6 +646,19 @@ async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_res
         assert started[k + 1] - started[k] >= 0.99 * usual[k], f"tick {k} took no time"
     rejoined = np.flatnonzero(live[:, 0] & ~result.run.extras["deadline_miss"][:, 0])
     assert rejoined.size and rejoined.max() > back, "robot 0, started again, never commanded again"
+
+
+async def test_a_robot_whose_id_is_not_in_the_run_says_so_and_the_run_goes_on():
+    harness = Harness(scenario(horizon=1.0))
+    played = asyncio.create_task(harness.play())
+    stray = RobotNode(MemoryTransport(harness.bus), KEYS, AgentOptions(9, retransmit_s=0.01), RobotFaults())
+    try:
+        with pytest.raises(NotInThisRunError, match=r"id 9 is outside this run's robots 0\.\.3"):
+            await stray.run()
+    finally:
+        stray.transport.close()
+    result = await played
+    assert result.run.steps == 10 and not result.run.extras["deadline_miss"].any()
 
 
 class CommandsWithheld(TransportWrapper):
