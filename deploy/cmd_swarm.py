@@ -556,4 +556,7 @@ def _supervise(swarm, world) -> int:
     for child in robots:
         child.process.join(max(0.0, deadline - time.monotonic()))
     swarm.report_deaths()
-    return world.process.exitcode if world.process.exitcode is not None else 1
+    code = world.process.exitcode
+    if code is None:
+        return 1
+    return 128 - code if code < 0 else code  # a world killed by signal S: 128 + S, as a shell says
