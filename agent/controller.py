@@ -83,6 +83,12 @@ def validate_params(params: ControllerParams) -> None:
         raise ValueError(f"dls_damping must be positive, got {params.dls_damping}")
     if params.v_max is not None and not params.v_max > 0.0:
         raise ValueError(f"v_max must be positive or None, got {params.v_max}")
+    for name in ("d_c", "goal_epsilon"):
+        if not getattr(params, name) > 0.0:
+            raise ValueError(f"{name} must be positive, got {getattr(params, name)}")
+    for name in ("singular_tolerance", "stall_speed"):
+        if not getattr(params, name) >= 0.0:
+            raise ValueError(f"{name} must be non-negative, got {getattr(params, name)}")
     validate_mu(params.mu)
 
 

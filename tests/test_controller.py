@@ -486,6 +486,10 @@ def test_barycentre_task_drives_the_heard_mean_to_the_goal_and_blocks_lower_task
         ({"pinv_tolerance": 0.0}, "pinv_tolerance"),
         ({"dls_damping": 0.0}, "dls_damping"),
         ({"v_max": 0.0}, "v_max"),
+        ({"d_c": -2.0}, "d_c must be positive"),
+        ({"goal_epsilon": 0.0}, "goal_epsilon must be positive"),
+        ({"singular_tolerance": -1.0}, "singular_tolerance must be non-negative"),
+        ({"stall_speed": -5.0}, "stall_speed must be non-negative"),
         ({"mu": FuzzyMu(centres=(0.0, 1.0), outputs=(0.0, 0.0))}, "negative"),
     ],
 )
