@@ -1142,4 +1142,15 @@ def _check_against_scenario(experiment: Experiment, lines: Mapping[str, int]) ->
     except ScenarioError as problem:
         line = lines.get("experiment.overrides" if problem.file == "<overrides>" else "experiment.scenario")
         raise ScheduleError(experiment.file, line, "experiment.scenario", str(problem)) from None
+    for entry in experiment.schedule.entries:
+        if entry.at.seconds(scenario.dt) >= scenario.horizon:
+            key = _time_key(entry.at, "at")
+            raise ScheduleError(
+                experiment.file,
+                entry.line(key),
+                f"fault[{entry.index}]",
+                f"{key} = {entry.at.value:g} is not before the run's horizon of {scenario.horizon:g} s: "
+                "the fault would never happen",
+                entry.index,
+            )
     experiment.events(scenario)

@@ -535,6 +535,8 @@ def experiment_error(text: str) -> ScheduleError:
         ('"run.horizon" = 20.0', '"run.horizon" = -1.0', 6, "experiment.scenario", "run.horizon"),
         ('"run.horizon" = 20.0', "run = { horizon = 20.0 }", 6, "experiment.overrides", "write dotted keys"),
         ("targets = [3]", "targets = [21]", 16, "fault[0]", "robot id(s) [21] outside 0..20"),
+        ("at = 5.0", "at = 20.0", 14, "fault[0]", "at = 20 is not before the run's horizon of 20 s"),
+        ("at = 5.0", "at_tick = 250", 14, "fault[0]", "at_tick = 250 is not before the run's horizon"),
     ],
 )
 def test_experiment_errors(old, new, line, where, reason):
