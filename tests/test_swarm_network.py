@@ -337,7 +337,7 @@ def test_recording_of_a_sigkilled_world_holds_every_tick_up_to_the_last_flush(tm
         time.sleep(4.0)
         os.kill(manifest["pids"]["world"], signal.SIGKILL)
         code, err = finish(proc, 120)
-    assert code != 0  # the world did not finish its run
+    assert code == 128 + signal.SIGKILL  # the world did not finish its run, and the shell is told why
     assert "world" in err and "SIGKILL" in err
     rec = read_recording(tmp_path / "run.mcap")
     assert not rec.complete
