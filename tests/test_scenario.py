@@ -405,3 +405,12 @@ def test_unstable_gains_checks_only_tasks_in_the_stack():
 def test_parse_scenario_names_its_source():
     with pytest.raises(ScenarioError, match=r"^inline:1: nme: unknown key; did you mean 'name'"):
         parse_scenario('nme = "x"\n', "inline")
+
+
+def test_a_table_set_as_a_value_and_a_file_that_is_not_utf8_say_so(tmp_path):
+    with pytest.raises(ScenarioError, match=r"^<overrides>: run: a table, not a value: set its keys"):
+        load_case("a", overrides={"run": 5})
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b'name = "x"\n[run]\n# caf\xe9\n')
+    with pytest.raises(ScenarioError, match=r"latin1.toml:3: not UTF-8 text \(byte 0xe9\)$"):
+        load_scenario(path)

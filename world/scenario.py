@@ -349,6 +349,9 @@ class _Source:
         """Refuse the first key that is not in ``known``, suggesting the closest known key."""
         for key in self.values:
             if key not in known:
+                inside = sorted(k for k in known if k.startswith(f"{key}."))
+                if inside:
+                    raise self.error(key, f"a table, not a value: set its keys, such as {inside[0]!r}")
                 close = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.5)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 raise self.error(key, f"unknown key{hint}")
@@ -820,6 +823,11 @@ def load_scenario(
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ScenarioError(str(path), None, None, f"cannot read: {error.strerror}") from None
+    except UnicodeDecodeError as error:
+        line = path.read_bytes()[: error.start].count(b"\n") + 1
+        raise ScenarioError(
+            str(path), None, line, f"not UTF-8 text (byte {error.object[error.start]:#04x})"
+        ) from None
     return parse_scenario(text, str(path), seed, overrides, allow_unstable_dt)
 
 
