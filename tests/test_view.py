@@ -119,7 +119,7 @@ def test_replay_of_a_cut_recording_says_so_and_renders_what_is_there(
 def test_replay_of_a_file_that_is_no_recording_fails_clearly(tmp_path: Path) -> None:
     (tmp_path / "junk.mcap").write_bytes(b"not mcap at all")
     result = _nsb("replay", str(tmp_path / "junk.mcap"))
-    assert result.returncode == 2 and "not a readable recording" in result.stderr
+    assert result.returncode == 2 and "not a readable recording (not an MCAP file)" in result.stderr
     assert not (tmp_path / "replay").exists()
 
 

@@ -58,6 +58,7 @@ from foxglove.messages import (
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC
 
 TOPIC_SCENE = "/nsb/scene"
 TOPIC_ROBOTS = "/nsb/robots"
@@ -887,10 +888,14 @@ def read_recording(path: str | PathLike[str]) -> Recording:
         ValueError: the file holds no recording of this format (or not even its metadata).
     """
     with open(path, "rb") as file:
+        if file.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise ValueError(f"{path}: not a readable recording (not an MCAP file)")
+        file.seek(0)
         try:
             contents = _read_contents(file)
         except McapError as error:
-            raise ValueError(f"{path}: not a readable recording ({error})") from error
+            why = str(error) or type(error).__name__  # some of the reader's errors say nothing
+            raise ValueError(f"{path}: not a readable recording ({why})") from error
     header = contents.metadata.get(METADATA_NAME)
     if header is None or header.get("format") != RECORDING_FORMAT:
         raise ValueError(f"{path}: no {METADATA_NAME} recording of format {RECORDING_FORMAT}")
