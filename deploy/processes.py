@@ -321,6 +321,7 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
         "fault_counters": result.fault_counters,
         "resumed_from": result.resumed_from,
         "states_resent": result.states_resent,
+        "conflicting_commands": {str(i): n for i, n in result.conflicting_commands.items()},
         "streams": result.stats,
         "robots": {str(i): counters for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,

@@ -469,6 +469,29 @@ async def test_a_command_on_another_robots_key_is_invalid_and_one_for_an_old_tic
     assert (result.stats["command"]["invalid"], result.stats["command"]["dropped"]) == (1, 1)
 
 
+async def test_a_second_different_command_for_a_tick_is_counted_as_a_conflict():
+    """Two processes running as one robot send two commands per tick that differ (a re-sent command is the
+    same bytes): the world keeps the first, drops the second and counts the conflict, by robot."""
+    sc = scenario(horizon=2.0)
+    harness = Harness(sc)
+    forger = MemoryTransport(harness.bus)
+    sent = []
+
+    def second_robot_zero(tick: int, t: float) -> None:
+        if tick == 11 and not sent:  # robot 0's tick-10 command is held until its tick-11 one comes
+            sent.append(tick)
+            forger.put(KEYS.command(0), encode(forged_command(0, 10)), "command")
+
+    try:
+        result = await harness.play(harness.world(tick_listeners=[second_robot_zero]))
+    finally:
+        forger.close()
+    assert result.conflicting_commands == {0: 1} and result.stats["command"]["dropped"] == 1
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    plain = await Harness(sc).play()
+    assert plain.conflicting_commands == {}
+
+
 async def test_a_lockstep_command_for_a_tick_gone_by_is_dropped_when_the_world_holds_none():
     """The world forgets a robot's command when its token goes; one for a played tick arriving after
     that (a late copy from before a crash) was kept, never applied and counted nowhere."""

@@ -34,6 +34,7 @@ import logging
 import math
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -199,6 +200,7 @@ class WorldResult:
     fault_counters: dict[str, float]
     resumed_from: int | None
     states_resent: int
+    conflicting_commands: dict[int, int]
 
 
 class WorldNode:
@@ -254,6 +256,8 @@ class WorldNode:
         self.commands: dict[int, Command] = {}
         self.states: dict[int, bytes] = {}
         self.states_resent = 0
+        self.conflicting_commands: Counter[int] = Counter()
+        self.command_payloads: dict[int, bytes] = {}
         self.builder = RunBuilder(scenario)
         self.reach = interaction_reach(scenario)
         self.tick = 0
@@ -335,6 +339,7 @@ class WorldNode:
             fault_counters=self.scheduled.counters() if self.scheduled is not None else {},
             resumed_from=self.resumed_from,
             states_resent=self.states_resent,
+            conflicting_commands=dict(sorted(self.conflicting_commands.items())),
         )
 
     # --- membership and commands -----------------------------------------------------------------------
@@ -355,6 +360,7 @@ class WorldNode:
             return
         if not self._fresh(command):
             self.stats["command"].dropped += 1
+            self._check_conflict(command, item.payload)
             return
         if not plausible(self.builder.positions[command.robot_id] + self.scenario.dt * command.velocity):
             # a velocity that takes the robot beyond any arena can only be damage: it holds still instead
@@ -363,6 +369,22 @@ class WorldNode:
             )
             return
         self.commands[command.robot_id] = command
+        self.command_payloads[command.robot_id] = item.payload
+
+    def _check_conflict(self, command: Command, payload: bytes) -> None:
+        """A second command of a robot for the tick held, with other bytes than the first (a re-sent
+        command is the same bytes): most likely two processes run with that robot's id."""
+        held = self.commands.get(command.robot_id)
+        if held is None or held.tick != command.tick or payload == self.command_payloads[command.robot_id]:
+            return
+        if not self.conflicting_commands[command.robot_id]:
+            _LOG.warning(
+                "robot %d: two different commands for tick %d: is a second process running as robot %d?",
+                command.robot_id,
+                command.tick,
+                command.robot_id,
+            )
+        self.conflicting_commands[command.robot_id] += 1
 
     def _telemetry(self, item: Sample) -> None:
         robot = self.robot_of(item.key)
