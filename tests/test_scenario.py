@@ -414,3 +414,10 @@ def test_a_table_set_as_a_value_and_a_file_that_is_not_utf8_say_so(tmp_path):
     path.write_bytes(b'name = "x"\n[run]\n# caf\xe9\n')
     with pytest.raises(ScenarioError, match=r"latin1.toml:3: not UTF-8 text \(byte 0xe9\)$"):
         load_scenario(path)
+
+
+def test_a_key_of_the_other_mu_kind_says_whose_key_it_is_and_a_non_string_kind_is_refused():
+    with pytest.raises(ScenarioError, match=r"controller.mu.a: a key of the gazi-passino mu; a fuzzy mu"):
+        load_case("a", overrides={"controller.mu.a": 0.01})
+    with pytest.raises(ScenarioError, match=r"controller.mu.kind: wrong type: expected a str"):
+        load_case("a", overrides={"controller.mu.kind": [1]})  # was a TypeError (unhashable list)

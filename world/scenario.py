@@ -445,7 +445,11 @@ def _known_keys(src: _Source) -> set[str]:
     known |= {"goal.position", "goal.region", "goal.radius"}
     known |= {f"controller.{k}" for k in (*_param_kinds(), "preset", "stack", "mu.kind")}
     kind = src.values.get("controller.mu.kind", "fuzzy")
-    known |= {f"controller.mu.{k}" for k in _mu_keys(kind)} if kind in _MU_KINDS else set()
+    known |= (
+        {f"controller.mu.{k}" for k in _mu_keys(kind)}
+        if isinstance(kind, str) and kind in _MU_KINDS
+        else set()
+    )
     return known
 
 
@@ -747,7 +751,21 @@ def _check_spacing(src: _Source, robots: np.ndarray, contact: float) -> None:
         )
 
 
+def _check_mu_keys(src: _Source) -> None:
+    """Refuse a key of one mu kind given with the other kind (a file's fuzzy keys left in place by a
+    ``--set controller.mu.kind``, say), saying whose key it is."""
+    kind = src.values.get("controller.mu.kind", "fuzzy")
+    if not isinstance(kind, str) or kind not in _MU_KINDS:
+        return  # the kind itself is refused when the mu is read
+    mine = _mu_keys(kind)
+    for other in _MU_KINDS:
+        for key in (f"controller.mu.{k}" for k in _mu_keys(other) if k not in mine):
+            if src.has(key):
+                raise src.error(key, f"a key of the {other} mu; a {kind} mu takes {', '.join(mine)}")
+
+
 def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
+    _check_mu_keys(src)
     src.check_known(_known_keys(src))
     seed, dt, horizon = _read_run(src)
     arena_size = src.get("arena.size", "vec2", np.array([500.0, 500.0]))
