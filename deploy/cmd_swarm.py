@@ -139,6 +139,7 @@ def add_parsers(subparsers: Any) -> None:
 
     add_event_loop_argument(router)
     add_zenoh_arguments(router)
+    router.add_argument("--quiet", action="store_true", help="do not say where it listens")
     router.set_defaults(func=run_router_command, mode="router")
 
     launch = subparsers.add_parser(
@@ -388,7 +389,9 @@ def run_router_command(args: argparse.Namespace) -> int:
     from nsb_swarm.deploy.processes import run_router
     from nsb_swarm.protocol.config import zenoh_config_from_args
 
-    return _with_zenoh("router", lambda: run_router(zenoh_config_from_args(args), args.event_loop))
+    return _with_zenoh(
+        "router", lambda: run_router(zenoh_config_from_args(args), args.event_loop, quiet=args.quiet)
+    )
 
 
 def _with_zenoh(command: str, run) -> int:

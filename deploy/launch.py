@@ -232,7 +232,7 @@ class Swarm:
 
     def start_router(self) -> Child:
         """The router process (router topology only); returns once it listens."""
-        child = self.start("router", ["router", "--listen", self.endpoint()])
+        child = self.start("router", ["router", "--listen", self.endpoint(), "--quiet"])  # in launch.json
         self._await_listener(child)
         return child
 

@@ -350,9 +350,9 @@ def _listening(config) -> str:
     return text
 
 
-def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
+def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:
     """A Zenoh session in router mode that serves until SIGTERM or SIGINT, on ``event_loop``
-    (one of ``EVENT_LOOPS``)."""
+    (one of ``EVENT_LOOPS``); it says where it listens unless ``quiet``."""
     import zenoh
 
     async def main() -> int:
@@ -363,7 +363,8 @@ def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
         except zenoh.ZError as error:
             raise zenoh_setup_error(error, "cannot open the router's Zenoh session") from None
         with session:
-            print(f"router: {_listening(config)}", file=sys.stderr, flush=True)
+            if not quiet:
+                print(f"router: {_listening(config)}", file=sys.stderr, flush=True)
             await stop.wait()
         return EXIT_OK
 
