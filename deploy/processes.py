@@ -270,13 +270,15 @@ def run_world(
             except JoinTimeoutError as error:
                 print(f"world: {error}", file=sys.stderr)
                 return EXIT_JOIN_TIMEOUT
-        from nsb_swarm.world.metrics import fell_behind, staleness
+        from nsb_swarm.world.metrics import fell_behind, staleness, world_behind
 
         ages = staleness(result.run)
         if out_dir is not None:
             write_world_result(result, out_dir, ages)
-        warning = fell_behind(ages)
-        if warning is not None:
+        warnings = [fell_behind(ages)]
+        if options.mode == "realtime":
+            warnings.append(world_behind(result.tick_wall_s, options.realtime_factor / scenario.dt))
+        for warning in filter(None, warnings):
             print(f"world: {warning}", file=sys.stderr)
         return EXIT_OK
 

@@ -821,12 +821,33 @@ async def test_realtime_under_loss_holds_the_last_command_and_records_the_ages()
     assert np.all(np.isfinite(extras["command_age"][5:]))
 
 
+class BurstyStates(TransportWrapper):
+    """A robot's transport that hands its states over five at a time, as a robot far behind the world's
+    clock finds them queued."""
+
+    def subscribe_callback(self, keyexpr, callback):
+        if not keyexpr.endswith("/state"):
+            return self.inner.subscribe_callback(keyexpr, callback)
+        held = []
+
+        def hold(sample) -> None:
+            held.append(sample)
+            if len(held) == 5:
+                for queued in held:
+                    callback(queued)
+                held.clear()
+
+        return self.inner.subscribe_callback(keyexpr, hold)
+
+
 async def test_a_realtime_robot_counts_every_state_it_never_took_up_as_dropped():
-    """A world ten times faster than its robots can follow: a robot answers only the newest state it holds,
-    and each state it received is answered, or counted dropped (superseded, or old), but for at most the
-    one it held when the world stopped."""
+    """Robots behind the world's clock: a robot answers only the newest state it holds, and each state it
+    received is answered, or counted dropped (superseded, or old), but for at most the one it held when
+    the world stopped."""
     harness = Harness(scenario(horizon=6.0), mode="realtime")
-    result = await harness.play(harness.world(WorldOptions(realtime_factor=200.0, stop_timeout_s=2.0)))
+    made = harness.transport
+    harness.transport = lambda i, faulty: made(i, faulty) if i is None else BurstyStates(made(i, faulty))
+    result = await harness.play(harness.world(WorldOptions(realtime_factor=20.0, stop_timeout_s=2.0)))
     superseded = 0
     for counters in result.robot_counters.values():
         answered = counters["command.sent"] - counters.get("node.commands_resent", 0)
@@ -866,6 +887,21 @@ async def test_a_realtime_clock_starts_once_every_robot_has_answered_the_first_t
     assert np.all(extras["data_age"][0] == 0)  # in ticks, as at every other tick
     assert np.all(extras["neighbours_heard"][0] == ROBOTS - 1)
     assert np.array_equal(result.run.velocities[0], recomputed(sc, sc.initial_positions))
+
+
+async def test_a_realtime_world_behind_its_clock_still_takes_in_the_newest_commands():
+    """A world asked for more ticks per second than it can play (here 10 000) is always behind its clock.
+    It used to integrate tick after tick without reading its inbox, so every robot's tick-0 command was
+    applied to the end (command age == tick, velocities frozen); it now folds in what came each tick."""
+    sc = scenario(horizon=6.0)
+    harness = Harness(sc, mode="realtime")
+    options = WorldOptions(retransmit_s=0.01, realtime_factor=1000.0, stop_timeout_s=2.0)
+    result = await harness.play(harness.world(options))
+    ages = result.run.extras["command_age"]
+    answered = np.arange(sc.steps)[:, None] - ages  # the tick each applied command answered
+    assert result.run.steps == sc.steps
+    assert (answered[-1] > 0).all(), answered[-1]  # every robot's later commands were applied
+    assert np.all(np.diff(answered, axis=0) >= 0)  # never an older command after a newer one
 
 
 async def test_realtime_progress_says_how_late_the_commands_are_and_lockstep_progress_does_not(capsys):

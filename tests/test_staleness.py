@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nsb_swarm.world.metrics import BEHIND_TICKS, age_summary, fell_behind, staleness
+from nsb_swarm.world.metrics import BEHIND_TICKS, age_summary, fell_behind, staleness, world_behind
 from nsb_swarm.world.run import RunBuilder
 from nsb_swarm.world.scenario import load_case
 
@@ -31,3 +31,11 @@ def test_a_swarm_that_keeps_up_gets_no_warning_and_one_that_fell_behind_is_told_
     warning = fell_behind(_ages(6.0))
     assert warning is not None
     assert "6 or more ticks old (the oldest 16)" in warning and "--realtime-factor" in warning
+
+
+def test_a_realtime_world_that_could_not_play_the_ticks_asked_says_how_far_behind_it_was():
+    kept = [0.0, 5.0, 5.1, 5.2, 5.3]  # a 5 s first tick (the barrier), then 10 ticks/s
+    assert world_behind(kept, 10.0) is None and world_behind(kept[:2], 80.0) is None
+    warning = world_behind(kept, 40.0)
+    assert warning.startswith("the world fell behind its own clock: it played 10.0 ticks/s of the 40.0")
+    assert "0.25 of the speed asked" in warning

@@ -8,7 +8,7 @@ than the contact distance. Everything returned by ``summarise`` is plain JSON (N
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -305,4 +305,24 @@ def fell_behind(ages: dict[str, dict[str, float] | None]) -> str | None:
         f"the robots fell behind the realtime clock: a tenth of the commands applied were "
         f"{command['p90']:.0f} or more ticks old (the oldest {command['max']:.0f}), and the run's "
         f"dynamics include that lag; run fewer robots per core or a lower --realtime-factor"
+    )
+
+
+KEPT_CLOCK = 0.9
+"""A realtime world that played fewer than this fraction of the ticks per second asked fell behind."""
+
+
+def world_behind(tick_wall_s: Sequence[float], asked_per_s: float) -> str | None:
+    """What to tell the user of a realtime world that could not play ``asked_per_s`` ticks a second
+    (``realtime_factor / dt``), from the wall times its ticks started (``tick_wall_s``, s; the first tick
+    is a barrier and left out), or None if it kept its clock (or played too few ticks to tell)."""
+    if len(tick_wall_s) < 3 or not tick_wall_s[-1] > tick_wall_s[1]:
+        return None
+    played = (len(tick_wall_s) - 2) / (tick_wall_s[-1] - tick_wall_s[1])
+    if not played < KEPT_CLOCK * asked_per_s:
+        return None
+    return (
+        f"the world fell behind its own clock: it played {played:.1f} ticks/s of the {asked_per_s:.1f} "
+        f"asked, so simulated time ran at {played / asked_per_s:.2f} of the speed asked; run fewer robots "
+        f"per core or a lower --realtime-factor"
     )

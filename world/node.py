@@ -413,8 +413,11 @@ class WorldNode:
 
     async def _pump(self, timeout: float, commands: int = 1) -> None:
         """Wait (at most ``timeout`` s) for an event other than a command, or for ``commands`` commands,
-        and fold in everything queued."""
-        await self.events.wait(max(timeout, 0.0), commands)
+        and fold in everything queued; with no time left, give the event loop a turn first (signals)."""
+        if timeout > 0.0:
+            await self.events.wait(timeout, commands)
+        else:
+            await asyncio.sleep(0)
         self._fold_in()
 
     async def _keep_pace(self, until: float) -> None:
@@ -654,8 +657,10 @@ class WorldNode:
         while self.tick < self.scenario.steps and not self.stop_reason:
             self._announce()
             next_tick += period
-            while loop.time() < next_tick:
-                # commands wait in the inbox until the tick is due: the latest of each robot applies
+            # Commands wait in the inbox until the tick is due: the latest of each robot applies. A world
+            # behind its clock still takes in what came (and gives the loop a turn) before integrating.
+            await self._pump(next_tick - loop.time(), commands=sys.maxsize)
+            while loop.time() < next_tick and not self.stop_reason:
                 await self._pump(next_tick - loop.time(), commands=sys.maxsize)
             self._integrate(zero_order_hold=True)
             self._progress()
