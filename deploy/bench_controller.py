@@ -25,6 +25,7 @@ import numpy as np
 
 from nsb_swarm.agent.controller import robot_velocity, swarm_velocities
 from nsb_swarm.agent.params import ControllerParams
+from nsb_swarm.protocol.config import counting_from, positive_float
 
 HELP = "robot-steps per second of the NSB controller, batch and per robot"
 DESCRIPTION = (
@@ -92,26 +93,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``nsb-swarm bench controller``."""
     parser.add_argument(
         "--sizes",
-        type=int,
+        type=counting_from(1),
         nargs="+",
         default=[21, 41, 200, 1000],
         metavar="N",
         help="swarm sizes to time (default: 21 41 200 1000)",
     )
     parser.add_argument(
-        "--obstacles", type=int, default=5, metavar="K", help="obstacles in the arena (default: 5)"
+        "--obstacles",
+        type=counting_from(0),
+        default=5,
+        metavar="K",
+        help="obstacles in the arena (default: 5)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random scenarios (default: 0)")
     parser.add_argument(
         "--batch-seconds",
-        type=float,
+        type=positive_float,
         default=2.0,
         metavar="S",
         help="time spent stepping the batch per size, at least 3 steps (default: 2.0)",
     )
     parser.add_argument(
         "--loop-seconds",
-        type=float,
+        type=positive_float,
         default=2.0,
         metavar="S",
         help="time spent stepping the per-robot loop per size, at least 1 step of N calls (default: 2.0)",

@@ -100,7 +100,11 @@ def run_plot(args: argparse.Namespace) -> int:
     run = _read_run_dir("plot", args.dir)
     if run is None:
         return 2
-    for path in save_figures(run, args.out or Path(args.dir) / "plots"):
+    out = Path(args.out) if args.out else Path(args.dir) / "plots"
+    if out.exists() and not out.is_dir():
+        print(f"nsb-swarm plot: --out {out} is a file, not a directory", file=sys.stderr)
+        return 2
+    for path in save_figures(run, out):
         print(f"wrote {path}")
     return 0
 
@@ -109,9 +113,15 @@ def run_animate(args: argparse.Namespace) -> int:
     """The ``animate`` command; returns the exit code (2 when DIR is not a run directory)."""
     from nsb_swarm.world.figures import save_animation
 
+    if Path(args.out).suffix.lower() != ".gif":
+        print(
+            f"nsb-swarm animate: --out {args.out}: the animation is written as a GIF (.gif)", file=sys.stderr
+        )
+        return 2
     run = _read_run_dir("animate", args.dir)
     if run is None:
         return 2
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     given = {"fps": args.fps, "every": args.every, "trail_s": args.trail}
     frames = save_animation(
         run, args.out, **{name: value for name, value in given.items() if value is not None}

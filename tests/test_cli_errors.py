@@ -39,6 +39,9 @@ def _refused(result: subprocess.CompletedProcess, says: str) -> None:
         (["world", *SMALL, "--run", "r", "--cfg", "foo"], "expected KEY:VALUE (VALUE in JSON5), got 'foo'"),
         (["world", *SMALL, "--run", "r", "--connect", "foo"], "Endpoints must be of the form"),
         (["router", "--listen", "tcp/127.0.0.1:notaport"], "cannot open the router's Zenoh session"),
+        (["bench", "controller", "--sizes", "0"], "argument --sizes: must be at least 1, got 0"),
+        (["bench", "controller", "--obstacles", "-1"], "argument --obstacles: must be at least 0"),
+        (["animate", "no-such-run", "--out", "x.mp4"], "--out x.mp4: the animation is written as a GIF"),
     ],
     ids=lambda value: value if isinstance(value, str) else " ".join(value[:1] + value[-2:]),
 )
