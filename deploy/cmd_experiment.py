@@ -113,7 +113,8 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         seeds = experiment.run_seeds if args.seeds is None else tuple(range(args.seeds))
         if args.report_only:
             seeds = seeds_in(args.out) if args.seeds is None else seeds
-            report = report_experiment(experiment, args.out, seeds, {"report_only": True})
+            settings = {**_recorded_settings(args.out), "report_only": True}
+            report = report_experiment(experiment, args.out, seeds, settings)
         else:
             report = run_experiment(experiment, args.out, seeds, args.jobs, options, progress)
     except (ScheduleError, ScenarioError, ValueError) as error:
@@ -121,6 +122,19 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     print(summary(report, args.out, time.monotonic() - started))
     return EXIT_OK if report["status"] == "completed" else EXIT_NOT_RUN
+
+
+def _recorded_settings(out: str) -> dict[str, Any]:
+    """The settings (--jobs, supervision options) the runs in ``out`` were made with, as its report.json
+    says, so that a rebuilt report keeps them; empty without a readable report."""
+    import json
+    from pathlib import Path
+
+    try:
+        settings = json.loads((Path(out) / "report.json").read_text()).get("settings", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return {k: v for k, v in settings.items() if k != "report_only"} if isinstance(settings, dict) else {}
 
 
 def summary(report: dict[str, Any], out: str, elapsed_s: float) -> str:

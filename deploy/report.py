@@ -330,14 +330,19 @@ def liveness(run: Run) -> dict[str, Any]:
 
 
 def stream_totals(world: Mapping[str, Any]) -> dict[str, Any]:
-    """Per stream the messages sent, received, invalid and dropped: the world's, and the robots' summed."""
+    """Per stream the messages sent, received, invalid and dropped: the world's, and the robots' summed
+    (their fault layers' counters with them); and the world's fault layer's counters."""
     robots: dict[str, dict[str, float]] = {}
     for counters in world.get("robots", {}).values():
         for name, value in counters.items():
             stream, _, counter = name.rpartition(".")
             totals = robots.setdefault(stream or name, {})
             totals[counter] = totals.get(counter, 0.0) + value
-    return {"world": world.get("streams", {}), "robots": robots}
+    return {
+        "world": world.get("streams", {}),
+        "robots": robots,
+        "world_faults": world.get("fault_counters", {}),
+    }
 
 
 def data(got: RunData, steps: int, alive: Sequence[int]) -> dict[str, Any]:

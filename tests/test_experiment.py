@@ -369,6 +369,7 @@ def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survi
     assert cli_main(["experiment", path, "--out", str(tmp_path / "out"), "--report-only"]) == 0
     rebuilt = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rebuilt["seeds"] == report["seeds"] and rebuilt["aggregate"] == report["aggregate"]
+    assert rebuilt["settings"] == {**report["settings"], "report_only": True}  # how the runs were made
     assert imread(tmp_path / "out" / "report.png").ndim == 3
 
 

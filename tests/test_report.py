@@ -278,6 +278,9 @@ def test_a_process_that_died_of_anything_but_the_nemesis_fails_the_processes_ver
 def test_stream_totals_sum_the_robots_counters_per_stream():
     totals = stream_totals({"robots": {"0": {"state.received": 3.0}, "1": {"state.received": 4.0, "x": 1.0}}})
     assert totals["robots"] == {"state": {"received": 7.0}, "x": {"x": 1.0}} and totals["world"] == {}
+    assert totals["world_faults"] == {}
+    lossy = {"fault_counters": {"fault.1-drop.command.dropped": 123}}
+    assert stream_totals(lossy)["world_faults"] == {"fault.1-drop.command.dropped": 123}
 
 
 # --- aggregate ---------------------------------------------------------------------------------------
