@@ -573,7 +573,7 @@ class WorldNode:
                 continue
             applied[i] = True
             u[i], active[i], heard[i] = c.velocity, c.active, c.neighbours_heard
-            age[i] = c.max_age / age_unit
+            age[i] = round(c.max_age / age_unit, 9)  # seconds / dt: whole ticks but for float noise
             command_age[i] = self.tick - c.tick
             for name in ("V", "independence", "singular", "stalled", "saturated"):
                 monitor[name][i] = getattr(c, name)
