@@ -26,7 +26,6 @@ from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
-from nsb_swarm.protocol.config import zenoh_setup_error
 from nsb_swarm.protocol.keys import Keys
 
 _LOG = logging.getLogger("nsb_swarm")
@@ -355,16 +354,12 @@ def _listening(config) -> str:
 def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:
     """A Zenoh session in router mode that serves until SIGTERM or SIGINT, on ``event_loop``
     (one of ``EVENT_LOOPS``); it says where it listens unless ``quiet``."""
-    import zenoh
+    from nsb_swarm.protocol.zenoh_transport import open_session
 
     async def main() -> int:
         stop = asyncio.Event()
         _on_signals(asyncio.get_running_loop(), lambda _name: stop.set())
-        try:
-            session = zenoh.open(config)
-        except zenoh.ZError as error:
-            raise zenoh_setup_error(error, "cannot open the router's Zenoh session") from None
-        with session:
+        with open_session(config, "the router's Zenoh session"):
             if not quiet:
                 print(f"router: {_listening(config)}", file=sys.stderr, flush=True)
             await stop.wait()

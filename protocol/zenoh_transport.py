@@ -44,6 +44,19 @@ def publisher_options(qos: StreamQoS) -> dict:
     return {**qos_options(qos), "reliability": reliability}
 
 
+def open_session(config: zenoh.Config, what: str = "the Zenoh session") -> zenoh.Session:
+    """``zenoh.open(config)``.
+
+    Raises:
+        ZenohSetupError: it could not open (an endpoint in use, nothing to connect to, ...), naming
+            ``what`` could not.
+    """
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as error:
+        raise zenoh_setup_error(error, f"cannot open {what}") from None
+
+
 class ZenohTransport(Transport):
     """A ``Transport`` on its own Zenoh session."""
 
@@ -61,10 +74,7 @@ class ZenohTransport(Transport):
         super().__init__()
         self.qos_mode = check_qos_mode(qos_mode)
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
-        try:
-            self._session = zenoh.open(config)
-        except zenoh.ZError as error:
-            raise zenoh_setup_error(error, "cannot open the Zenoh session") from None
+        self._session = open_session(config)
 
     @property
     def zid(self) -> str:

@@ -444,13 +444,16 @@ def _known_keys(src: _Source) -> set[str]:
     known |= {f"obstacles.{k}" for k in obstacle_keys}
     known |= {"goal.position", "goal.region", "goal.radius"}
     known |= {f"controller.{k}" for k in (*_param_kinds(), "preset", "stack", "mu.kind")}
-    kind = src.values.get("controller.mu.kind", "fuzzy")
-    known |= (
-        {f"controller.mu.{k}" for k in _mu_keys(kind)}
-        if isinstance(kind, str) and kind in _MU_KINDS
-        else set()
-    )
+    kind = _mu_kind(src)
+    known |= {f"controller.mu.{k}" for k in _mu_keys(kind)} if kind is not None else set()
     return known
+
+
+def _mu_kind(src: _Source) -> str | None:
+    """The mu kind the scenario names (fuzzy when it names none), None when it is not a known kind (that
+    is refused when the mu is read)."""
+    kind = src.values.get("controller.mu.kind", "fuzzy")
+    return kind if isinstance(kind, str) and kind in _MU_KINDS else None
 
 
 def _read_stack(src: _Source) -> tuple[str, ...]:
@@ -754,9 +757,9 @@ def _check_spacing(src: _Source, robots: np.ndarray, contact: float) -> None:
 def _check_mu_keys(src: _Source) -> None:
     """Refuse a key of one mu kind given with the other kind (a file's fuzzy keys left in place by a
     ``--set controller.mu.kind``, say), saying whose key it is."""
-    kind = src.values.get("controller.mu.kind", "fuzzy")
-    if not isinstance(kind, str) or kind not in _MU_KINDS:
-        return  # the kind itself is refused when the mu is read
+    kind = _mu_kind(src)
+    if kind is None:
+        return
     mine = _mu_keys(kind)
     for other in _MU_KINDS:
         for key in (f"controller.mu.{k}" for k in _mu_keys(other) if k not in mine):
@@ -842,7 +845,7 @@ def load_scenario(
     except OSError as error:
         raise ScenarioError(str(path), None, None, f"cannot read: {error.strerror}") from None
     except UnicodeDecodeError as error:
-        line = path.read_bytes()[: error.start].count(b"\n") + 1
+        line = error.object[: error.start].count(b"\n") + 1
         raise ScenarioError(
             str(path), None, line, f"not UTF-8 text (byte {error.object[error.start]:#04x})"
         ) from None
