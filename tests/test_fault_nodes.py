@@ -775,8 +775,10 @@ async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchang
     recorder.close()
     await asyncio.sleep(0.05)
 
+    # The crash comes as tick 25 is announced: tick 24 was integrated, but a tick's record is written
+    # once the next tick's states are out, so the file ends with tick 23 and the run resumes at 24.
     recording = resume_recording(tmp_path)
-    assert (tmp_path / "run.1.mcap").exists() and recording.ticks.tolist() == list(range(25))
+    assert (tmp_path / "run.1.mcap").exists() and recording.ticks.tolist() == list(range(24))
     with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as again:
         copy_recording(recording, again)
         second = harness.world(sinks=(again,))
@@ -785,7 +787,7 @@ async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchang
         second.transport.close()
     await asyncio.gather(*harness.tasks.values())
 
-    assert result.resumed_from == 25
+    assert result.resumed_from == 24
     assert np.array_equal(result.run.positions, simulate(sc).positions)
     final = read_recording(tmp_path / "run.mcap")
     assert final.ticks.tolist() == list(range(sc.steps))

@@ -246,6 +246,8 @@ class WorldNode:
         self.scheduled = ScheduledFaults(transport, faults.applied, scenario.dt) if faults.applied else None
         self.fault_log: list[dict] = []
         self.bodies_recorded: tuple | None = None
+        self.unwritten_step: Callable[[], None] | None = None
+        self.unwritten_protocol: list[tuple[str, bytes, float]] = []
         self.n = scenario.n_robots
         self.members = Membership(self.n)
         self.expected = np.ones(self.n, dtype=bool)
@@ -311,18 +313,21 @@ class WorldNode:
         self.transport.liveliness_callback(self.keys.robots_alive, self.events.push)
         self.transport.declare_token(self.keys.world_alive)
         start = time.monotonic()
-        await self._join()
-        joined = time.monotonic()
-        first = self.tick
-        self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
         try:
-            if self.options.mode == "lockstep":
-                await self._lockstep()
-            else:
-                await self._realtime()
+            await self._join()
+            joined = time.monotonic()
+            first = self.tick
+            self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
+            try:
+                if self.options.mode == "lockstep":
+                    await self._lockstep()
+                else:
+                    await self._realtime()
+            finally:
+                self._progress(final=True)
+                await self._stop_swarm("the run is over")
         finally:
-            self._progress(final=True)
-            await self._stop_swarm("the run is over")
+            self._write_records()
         wall = time.monotonic() - joined
         return WorldResult(
             run=self.builder.build(),
@@ -540,8 +545,21 @@ class WorldNode:
         self._record_protocol(key, payload)
 
     def _record_protocol(self, key: str, payload: bytes) -> None:
-        for sink in self.protocol_sinks:
-            sink.write_protocol(key, payload, self.tick * self.scenario.dt)
+        """Hold a message sent or received for the protocol sinks (``_write_records`` writes it)."""
+        if self.protocol_sinks:
+            self.unwritten_protocol.append((key, payload, self.tick * self.scenario.dt))
+
+    def _write_records(self) -> None:
+        """Hand the sinks what ``_record`` and ``_record_protocol`` hold. Called once a tick's states
+        are out (and at the end): the writing then overlaps the robots' work on that tick instead of
+        holding the whole swarm up between the last command of one tick and the first state of the next."""
+        if self.unwritten_step is not None:
+            write, self.unwritten_step = self.unwritten_step, None
+            write()
+        protocol, self.unwritten_protocol = self.unwritten_protocol, []
+        for key, payload, t in protocol:
+            for sink in self.protocol_sinks:
+                sink.write_protocol(key, payload, t)
 
     def _waiting_for(self) -> np.ndarray:
         """Live robots whose command for the current tick has not come."""
@@ -595,16 +613,21 @@ class WorldNode:
         self.tick += 1
 
     def _record(self, positions, u, active, monitor, live, extras) -> None:
-        """Hand the step to every sink; the obstacle set only when departures or returns changed it."""
+        """Hold the step for every sink (``_write_records`` writes it); the obstacle set only when
+        departures or returns changed it."""
         geometry = {}
         bodies = tuple(sorted(self.bodies))
         if bodies != self.bodies_recorded:
             centres, d_o, radii = self._obstacles()
             geometry = {"obstacles": centres, "d_o": d_o, "radii": radii}
             self.bodies_recorded = bodies
-        t = self.tick * self.scenario.dt
-        for sink in self.sinks:
-            sink.write_tick(self.tick, t, positions, u, active, monitor, live=live, extras=extras, **geometry)
+        tick, t = self.tick, self.tick * self.scenario.dt
+
+        def write() -> None:
+            for sink in self.sinks:
+                sink.write_tick(tick, t, positions, u, active, monitor, live=live, extras=extras, **geometry)
+
+        self.unwritten_step = write
 
     async def _lockstep(self) -> None:
         first = self.tick
@@ -617,6 +640,7 @@ class WorldNode:
         ``first``: the first tick this world plays, whose deadline is ``first_tick_deadline_s``."""
         loop = asyncio.get_running_loop()
         self._announce()
+        self._write_records()
         budget = self.options.first_tick_deadline_s if first else self.options.command_deadline_s
         deadline = loop.time() + budget
         resent, stalled, awaited = False, 0, int(self.members.live.sum())
@@ -656,6 +680,7 @@ class WorldNode:
         next_tick = loop.time()
         while self.tick < self.scenario.steps and not self.stop_reason:
             self._announce()
+            self._write_records()
             next_tick += period
             # Commands wait in the inbox until the tick is due: the latest of each robot applies. A world
             # behind its clock still takes in what came (and gives the loop a turn) before integrating.
