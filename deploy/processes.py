@@ -324,13 +324,19 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
         "states_resent": result.states_resent,
         "conflicting_commands": {str(i): n for i, n in result.conflicting_commands.items()},
         "streams": result.stats,
-        "robots": {str(i): counters for i, counters in sorted(result.robot_counters.items())},
+        "robots": {str(i): _whole(counters) for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,
         "tick_wall_s": result.tick_wall_s,
         "clock_origin_s": result.clock_origin_s,
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
     return metrics
+
+
+def _whole(counters: dict[str, float]) -> dict[str, float | int]:
+    """A robot's telemetry counters with the whole numbers as ints (telemetry carries floats, and the
+    world's own counters beside them in world.json are ints)."""
+    return {name: int(value) if float(value).is_integer() else value for name, value in counters.items()}
 
 
 def _deadline_misses(run) -> tuple[int, int]:

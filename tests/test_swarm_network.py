@@ -68,6 +68,7 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_peer(tmp_path):
     world = world_json(tmp_path)
     assert world["deadline_misses"] == 0
     assert sorted(map(int, world["robots"])) == list(range(21))  # every robot's last counters came
+    assert {type(value) for counters in world["robots"].values() for value in counters.values()} == {int}
 
 
 @pytest.mark.timeout(300)
