@@ -387,7 +387,10 @@ class RobotNode:
 
     async def run(self) -> str:
         """Join the swarm and follow the world's ticks; returns why the node stopped."""
-        self.scenario = await self._fetch_scenario()
+        scenario = await self._fetch_scenario()
+        if scenario is None:
+            return self.stop_reason  # stopped while waiting for the world: it had nothing to do yet
+        self.scenario = scenario
         self.n = self.scenario.n_robots
         if self.i >= self.n:
             raise NotInThisRunError(f"id {self.i} is outside this run's robots 0..{self.n - 1}")
@@ -421,7 +424,12 @@ class RobotNode:
         rng = np.random.default_rng([self.faults.seed, self.i, SENSING_STREAM])
         self.alterations = Alterations(self.faults.sensing, dt, rng)
 
-    async def _fetch_scenario(self) -> Scenario:
+    async def _fetch_scenario(self) -> Scenario | None:
+        """The world's scenario; None if the node is stopped first.
+
+        Raises:
+            TimeoutError: no usable scenario within the startup timeout.
+        """
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.options.startup_timeout_s
         while loop.time() < deadline and not self.stopping.is_set():
@@ -431,6 +439,8 @@ class RobotNode:
                 except Exception as error:  # a foreign or broken scenario: say so, keep asking
                     _LOG.warning("robot %d: unusable scenario reply: %s", self.i, error)
             await asyncio.sleep(0.05)
+        if self.stopping.is_set():
+            return None
         raise TimeoutError(f"no scenario on {self.keys.scenario} within {self.options.startup_timeout_s} s")
 
     def telemetry_fields(self) -> dict[str, float]:

@@ -291,7 +291,10 @@ def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_por
         from nsb_swarm.world.recording import RunRecorder
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        recorder = RunRecorder(Path(out_dir) / "run.mcap", scenario.to_dict(), scenario.params.stack)
+        if not os.access(out_dir, os.W_OK | os.X_OK):
+            raise PermissionError(f"cannot write in the run directory {out_dir}")
+        path, content = Path(out_dir) / "run.mcap", scenario.to_dict()
+        recorder = RecorderOnFirstTick(lambda: RunRecorder(path, content, scenario.params.stack))
         sinks.append(stack.enter_context(recorder))
     if live_port is not None:
         from nsb_swarm.world.live import LiveView
@@ -337,6 +340,51 @@ def _whole(counters: dict[str, float]) -> dict[str, float | int]:
     """A robot's telemetry counters with the whole numbers as ints (telemetry carries floats, and the
     world's own counters beside them in world.json are ints)."""
     return {name: int(value) if float(value).is_integer() else value for name, value in counters.items()}
+
+
+class RecorderOnFirstTick:
+    """The world's ``RunRecorder``, created by ``make`` at the first tick or protocol message written
+    to it (log messages before then are held and written first): a world that fails before its swarm has
+    joined (a join timeout) does not replace an earlier run's recording in its run directory."""
+
+    def __init__(self, make: Callable[[], Any]) -> None:
+        self.make = make
+        self.recorder = None
+        self.held: list[tuple[tuple, dict]] = []
+
+    def log(self, *args, **kwargs) -> None:
+        """``RunRecorder.log``, held until the recorder exists."""
+        if self.recorder is None:
+            self.held.append((args, kwargs))
+        else:
+            self.recorder.log(*args, **kwargs)
+
+    def write_tick(self, *args, **kwargs) -> None:
+        """``RunRecorder.write_tick``; the first creates the recorder."""
+        self._opened().write_tick(*args, **kwargs)
+
+    def write_protocol(self, *args, **kwargs) -> None:
+        """``RunRecorder.write_protocol``; the first creates the recorder."""
+        self._opened().write_protocol(*args, **kwargs)
+
+    def close(self) -> None:
+        """Close the recorder if there is one."""
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def __enter__(self) -> RecorderOnFirstTick:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _opened(self):
+        if self.recorder is None:
+            self.recorder = self.make()
+            for args, kwargs in self.held:
+                self.recorder.log(*args, **kwargs)
+            self.held.clear()
+        return self.recorder
 
 
 def _deadline_misses(run) -> tuple[int, int]:

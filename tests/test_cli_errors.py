@@ -4,9 +4,11 @@ what is wrong, never a traceback, and nothing is left running."""
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -79,3 +81,41 @@ def test_a_world_whose_live_view_port_is_taken_says_so_and_the_launch_fails_clea
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert f"world: cannot serve the live view on 127.0.0.1:{port}" in result.stderr
     assert "nsb-swarm launch: world exited with code 1 before listening" in result.stderr
+
+
+def test_a_world_that_fails_before_its_swarm_joins_leaves_an_earlier_run_as_it_was(tmp_path):
+    """A taken port, a taken live-view port or a join timeout: the earlier run's recording stays."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.mcap").write_bytes(b"an earlier run")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        world = ["world", *SMALL, "--run", "earlier", "--out", str(out), "--join-timeout", "0.5"]
+        _refused(_nsb(*world, "--listen", f"tcp/127.0.0.1:{port}"), "Address already in use")
+        live = _nsb(*world, "--listen", "tcp/127.0.0.1:0", "--live", str(port))
+        assert live.returncode == 1 and "cannot serve the live view" in live.stderr, live.stderr
+    late = _nsb(*world, "--listen", "tcp/127.0.0.1:0")
+    assert late.returncode == 3 and "did not join within 0.5 s" in late.stderr, late.stderr
+    assert (out / "run.mcap").read_bytes() == b"an earlier run"
+    assert sorted(path.name for path in out.iterdir()) == ["run.mcap"]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_an_agent_stopped_while_it_waits_for_a_world_exits_cleanly(signum):
+    agent = subprocess.Popen(
+        [*CLI, "agent", "--id", "0", "--run", "nobody-here", "--listen", "tcp/127.0.0.1:0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(3.0)  # imports done, session open, asking for the scenario
+        agent.send_signal(signum)
+        _, stderr = agent.communicate(timeout=10)
+    finally:
+        agent.kill()
+        agent.wait()
+    assert agent.returncode == 0, stderr
+    assert "no scenario" not in stderr and "Traceback" not in stderr, stderr

@@ -313,21 +313,21 @@ class WorldNode:
         self.transport.liveliness_callback(self.keys.robots_alive, self.events.push)
         self.transport.declare_token(self.keys.world_alive)
         start = time.monotonic()
+        await self._join()  # a swarm that did not join leaves nothing in the sinks but log messages
+        joined = time.monotonic()
+        first = self.tick
+        self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
         try:
-            await self._join()
-            joined = time.monotonic()
-            first = self.tick
-            self._put(self.keys.control, Control(kind="start", reason="", stamp=time.time()), "control")
-            try:
-                if self.options.mode == "lockstep":
-                    await self._lockstep()
-                else:
-                    await self._realtime()
-            finally:
-                self._progress(final=True)
-                await self._stop_swarm("the run is over")
+            if self.options.mode == "lockstep":
+                await self._lockstep()
+            else:
+                await self._realtime()
         finally:
-            self._write_records()
+            self._progress(final=True)
+            try:
+                await self._stop_swarm("the run is over")
+            finally:
+                self._write_records()
         wall = time.monotonic() - joined
         return WorldResult(
             run=self.builder.build(),
