@@ -133,12 +133,12 @@ def add_parsers(subparsers: Any) -> None:
         "router",
         help="run a Zenoh router session",
         description="A Zenoh session in router mode (for client topologies and "
-        "for joining hosts); serves until SIGTERM or SIGINT.",
+        "for joining hosts), whatever a --config file's mode; serves until SIGTERM or SIGINT.",
     )
     from nsb_swarm.protocol.config import add_zenoh_arguments
 
     add_event_loop_argument(router)
-    add_zenoh_arguments(router)
+    add_zenoh_arguments(router, with_mode=False)
     router.add_argument("--quiet", action="store_true", help="do not say where it listens")
     router.set_defaults(func=run_router_command, mode="router")
 

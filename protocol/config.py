@@ -25,16 +25,18 @@ LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 DEFAULT_LEASE_S = 1.5
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the Zenoh connection flags to ``parser`` (read them back with ``zenoh_config_from_args``)."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, with_mode: bool = True) -> None:
+    """Add the Zenoh connection flags to ``parser`` (read them back with ``zenoh_config_from_args``);
+    without ``with_mode`` there is no ``--mode`` and the parser must set a default ``mode``."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument(
-        "--mode",
-        "-m",
-        choices=MODES,
-        default=None,
-        help="Zenoh session mode (default: the file's, else peer)",
-    )
+    if with_mode:
+        group.add_argument(
+            "--mode",
+            "-m",
+            choices=MODES,
+            default=None,
+            help="Zenoh session mode (default: the file's, else peer)",
+        )
     group.add_argument(
         "--connect",
         "-e",
@@ -65,7 +67,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-multicast-scouting",
         dest="multicast_scouting",
         action="store_false",
-        help="disable multicast scouting (the default)",
+        help="disable multicast scouting (the default, but for a --config file's own setting)",
     )
     scouting.add_argument(
         "--multicast-scouting",
@@ -73,13 +75,14 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="enable multicast scouting",
     )
-    parser.set_defaults(multicast_scouting=False)
+    parser.set_defaults(multicast_scouting=None)
     group.add_argument(
         "--lease",
         type=positive_float,
-        default=DEFAULT_LEASE_S,
+        default=None,
         metavar="SECONDS",
-        help=f"transport lease: a silent peer is dropped after this long (default {DEFAULT_LEASE_S})",
+        help=f"transport lease: a silent peer is dropped after this long (default {DEFAULT_LEASE_S}, "
+        "or a --config file's own)",
     )
 
 
@@ -142,13 +145,15 @@ def zenoh_config(
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
     overrides: Iterable[str | tuple[str, str]] = (),
-    multicast: bool = False,
-    lease_s: float = DEFAULT_LEASE_S,
+    multicast: bool | None = None,
+    lease_s: float | None = None,
 ) -> zenoh.Config:
     """Build a Zenoh configuration.
 
     Applied in this order, later winning: the file (or Zenoh's defaults and ``SWARM_SETTINGS``), ``mode``,
-    endpoints, multicast, lease, then ``overrides``.
+    endpoints, multicast, lease, then ``overrides``. A file is taken as it is (Zenoh's defaults filling
+    what it leaves out, such as multicast scouting on and a 10 s lease); only the arguments given change
+    it.
 
     Args:
         mode: ``"peer"``, ``"client"`` or ``"router"``; None keeps the file's (Zenoh's default: peer).
@@ -156,8 +161,9 @@ def zenoh_config(
         listen: endpoints to listen on; when empty and the file sets none, ``tcp/127.0.0.1:0``.
         config_file: a Zenoh JSON5 configuration file.
         overrides: ``"KEY:VALUE"`` strings or ``(key, json5_value)`` pairs.
-        multicast: enable multicast scouting.
-        lease_s: transport lease in seconds (``transport/link/tx/lease``).
+        multicast: enable multicast scouting; None: the file's, else off.
+        lease_s: transport lease in seconds (``transport/link/tx/lease``); None: the file's, else
+            ``DEFAULT_LEASE_S``.
 
     Raises:
         ValueError: unknown mode, non-positive lease or a malformed override.
@@ -167,7 +173,7 @@ def zenoh_config(
 
     if mode is not None and mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    if not lease_s > 0:
+    if lease_s is not None and not lease_s > 0:
         raise ValueError(f"lease must be positive, got {lease_s} s")
     if config_file is not None:
         config = zenoh.Config.from_file(str(config_file))
@@ -184,8 +190,11 @@ def zenoh_config(
     elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
         # Zenoh's own default listens on every interface ([::]); a local swarm must not.
         config.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
-    config.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
+    if multicast is not None or config_file is None:
+        config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if lease_s is not None or config_file is None:
+        lease_ms = round((DEFAULT_LEASE_S if lease_s is None else lease_s) * 1000)
+        config.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     for override in overrides:
         key, value = parse_override(override) if isinstance(override, str) else override
         config.insert_json5(key, value)

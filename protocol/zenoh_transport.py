@@ -13,17 +13,35 @@ transport on every path out (``with``/``finally``), never from a callback.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import logging
+import signal
+import threading
+import time
 from collections.abc import Callable
 
 import zenoh
 
 from nsb_swarm.protocol.bridge import call_soon_safe
-from nsb_swarm.protocol.config import StreamQoS, check_qos_mode, stream_qos, zenoh_setup_error
+from nsb_swarm.protocol.config import (
+    StreamQoS,
+    ZenohSetupError,
+    check_qos_mode,
+    stream_qos,
+    zenoh_setup_error,
+)
 from nsb_swarm.protocol.keys import concrete_key, selector_key, validate_keyexpr
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
 
 _LOG = logging.getLogger("nsb_swarm.protocol")
+
+CLIENT_WAIT_S = 30.0
+"""How long a client session keeps trying to reach what it connects to, s. Zenoh's client mode tries
+once and fails, so a world or robot started before its router (on another host, say) would exit at once;
+peers keep trying in the background by themselves."""
+
+_RETRY_S = 0.25
 
 _GRACE_S = 1.0
 """How long past its own timeout a query may take before we stop waiting for Zenoh to end it."""
@@ -44,8 +62,11 @@ def publisher_options(qos: StreamQoS) -> dict:
     return {**qos_options(qos), "reliability": reliability}
 
 
-def open_session(config: zenoh.Config, what: str = "the Zenoh session") -> zenoh.Session:
-    """``zenoh.open(config)``.
+def open_session(
+    config: zenoh.Config, what: str = "the Zenoh session", client_wait_s: float = CLIENT_WAIT_S
+) -> zenoh.Session:
+    """``zenoh.open(config)``; a client session that cannot connect yet is tried again every
+    ``_RETRY_S`` for ``client_wait_s`` seconds (saying so once; Ctrl-C ends the wait).
 
     Raises:
         ZenohSetupError: it could not open (an endpoint in use, nothing to connect to, ...), naming
@@ -54,18 +75,50 @@ def open_session(config: zenoh.Config, what: str = "the Zenoh session") -> zenoh
     try:
         return zenoh.open(config)
     except zenoh.ZError as error:
-        raise zenoh_setup_error(error, f"cannot open {what}") from None
+        if json.loads(config.get_json("mode")) != "client" or client_wait_s <= 0:
+            raise zenoh_setup_error(error, f"cannot open {what}") from None
+    endpoints = ", ".join(json.loads(config.get_json("connect/endpoints")))
+    _LOG.warning("nothing to connect to at %s yet: trying for %g s", endpoints, client_wait_s)
+    give_up = time.monotonic() + client_wait_s
+    with _interruptible():
+        try:
+            while True:
+                time.sleep(_RETRY_S)
+                try:
+                    return zenoh.open(config)
+                except zenoh.ZError as error:
+                    if time.monotonic() >= give_up:
+                        raise zenoh_setup_error(error, f"cannot open {what}") from None
+        except KeyboardInterrupt:
+            raise ZenohSetupError(f"cannot open {what}: interrupted while waiting for {endpoints}") from None
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """The first Ctrl-C raises KeyboardInterrupt at once (asyncio's own handler would only cancel the
+    main task, which a blocking wait never sees); the handler before is restored on the way out."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 class ZenohTransport(Transport):
     """A ``Transport`` on its own Zenoh session."""
 
-    def __init__(self, config: zenoh.Config, qos_mode: str = "lockstep") -> None:
+    def __init__(
+        self, config: zenoh.Config, qos_mode: str = "lockstep", client_wait_s: float = CLIENT_WAIT_S
+    ) -> None:
         """Open the session.
 
         Args:
             config: see ``config.zenoh_config``.
             qos_mode: ``"lockstep"`` or ``"realtime"``: which column of ``config.QOS`` publishers use.
+            client_wait_s: a client session keeps trying to connect this long (``open_session``).
 
         Raises:
             ValueError: unknown ``qos_mode``.
@@ -74,7 +127,7 @@ class ZenohTransport(Transport):
         super().__init__()
         self.qos_mode = check_qos_mode(qos_mode)
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
-        self._session = open_session(config)
+        self._session = open_session(config, client_wait_s=client_wait_s)
 
     @property
     def zid(self) -> str:

@@ -10,7 +10,9 @@ import argparse
 import asyncio
 import json
 import signal
+import socket
 import struct
+import threading
 import time
 
 import pytest
@@ -111,7 +113,23 @@ def test_a_config_file_keeps_its_own_listen_endpoints_and_mode(tmp_path):
     config = zenoh_config(mode=None, config_file=path)
     assert _json(config, "mode") == "client"
     assert _json(config, "listen/endpoints") == ["tcp/127.0.0.1:7999"]
-    assert _json(config, "scouting/multicast/enabled") is False
+
+
+def test_a_config_file_keeps_its_own_lease_and_scouting_unless_the_flags_are_given(tmp_path):
+    path = tmp_path / "z.json5"
+    path.write_text("{scouting: {multicast: {enabled: true}}, transport: {link: {tx: {lease: 6000}}}}")
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    from_file = zenoh_config_from_args(parser.parse_args(["--config", str(path)]))
+    assert _json(from_file, "scouting/multicast/enabled") is True
+    assert _json(from_file, "transport/link/tx/lease") == 6000
+    flags = parser.parse_args(["--config", str(path), "--no-multicast-scouting", "--lease", "2"])
+    assert _json(zenoh_config_from_args(flags), "scouting/multicast/enabled") is False
+    assert _json(zenoh_config_from_args(flags), "transport/link/tx/lease") == 2000
+    # Without a file: off and 1.5 s (the defaults of the flags).
+    plain = zenoh_config_from_args(parser.parse_args([]))
+    assert _json(plain, "scouting/multicast/enabled") is False
+    assert _json(plain, "transport/link/tx/lease") == 1500
 
 
 @pytest.mark.parametrize("kwargs, message", [({"mode": "server"}, "mode"), ({"lease_s": 0.0}, "lease")])
@@ -131,7 +149,7 @@ def test_command_line_flags_match_zenohs_examples():
         None,
         [],
     )
-    assert defaults.multicast_scouting is False and defaults.lease == 1.5
+    assert defaults.multicast_scouting is None and defaults.lease is None  # zenoh_config's defaults
     argv = ["-m", "client", "-e", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2", "-l", "tcp/127.0.0.1:3"]
     argv += ["--cfg", "transport/unicast/max_links:3", "--multicast-scouting", "--lease", "0.5"]
     args = parser.parse_args(argv)
@@ -347,9 +365,34 @@ def test_opening_fails_fast_with_nothing_to_connect_to():
     with pytest.raises(ValueError, match="QoS mode"):
         ZenohTransport(peer_config(), qos_mode="turbo")
     config = zenoh_config(mode="client", connect=[endpoint(free_port())])
+    started = time.monotonic()
     with pytest.raises(ZenohSetupError, match="cannot open the Zenoh session") as caught:
-        ZenohTransport(config)
+        ZenohTransport(config, client_wait_s=0.5)  # a client keeps trying that long, then gives up
+    assert 0.5 <= time.monotonic() - started < 5.0
     assert ".rs:" not in str(caught.value)  # Zenoh's Rust source location is left out
+    with socket.socket() as taken:  # a peer that cannot listen does not wait
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        started = time.monotonic()
+        with pytest.raises(ZenohSetupError, match="Address already in use"):
+            ZenohTransport(zenoh_config(listen=[endpoint(taken.getsockname()[1])]))
+        assert time.monotonic() - started < 0.5
+
+
+@network
+def test_a_client_started_before_its_router_connects_once_the_router_is_up():
+    port = free_port()
+    client = zenoh_config(mode="client", connect=[endpoint(port)])
+    router = zenoh_config(mode="router", listen=[endpoint(port)])
+    opened: list[ZenohTransport] = []
+    waiting = threading.Thread(target=lambda: opened.append(ZenohTransport(client, client_wait_s=20.0)))
+    waiting.start()
+    time.sleep(1.0)
+    assert not opened  # still waiting: nothing listens yet
+    with zenoh.open(router):
+        waiting.join(timeout=15.0)
+        assert opened, "the client did not connect once the router was up"
+        opened[0].close()
 
 
 # --- real processes -------------------------------------------------------------------------------
