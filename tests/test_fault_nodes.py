@@ -112,7 +112,7 @@ class Harness:
     def start_robot(self, i: int, **options) -> RobotNode:
         faults = RobotFaults(tuple(robot_events(self.events, i)), self.seed)
         transport = self.transport(i, bool(faults.message))
-        agent = AgentOptions(i, mode=self.mode, **{"retransmit_s": 0.01, **options})
+        agent = AgentOptions(i, **{"mode": self.mode, "retransmit_s": 0.01, **options})
         node = self.robots[i] = RobotNode(transport, KEYS, agent, faults)
         self.tasks[i] = asyncio.get_running_loop().create_task(self._run(node))
         return node
@@ -957,3 +957,18 @@ async def test_a_robot_says_once_it_has_sent_its_first_command():
     harness.kill_robot(0)
     await harness.play()
     assert len(harness.robots) == ROBOTS and all(r.commanding.is_set() for r in harness.robots.values())
+
+
+async def test_a_lockstep_world_warns_once_about_a_robot_on_the_realtime_clock(caplog):
+    """Robot 2 runs --clock realtime against a lockstep world: its data ages come in seconds (fractions of
+    ticks), the world says so once, names it, and plays on; robots on the lockstep clock never warn."""
+    sc = scenario(horizon=2.0)
+    with caplog.at_level("WARNING", logger="nsb_swarm.world"):
+        result = await Harness(sc).play(options={2: {"mode": "realtime"}})
+    warned = [r.getMessage() for r in caplog.records if "not whole ticks" in r.getMessage()]
+    assert len(warned) == 1 and warned[0].startswith("robot 2 gives its data's age as"), warned
+    assert result.run.steps == sc.steps
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nsb_swarm.world"):
+        await Harness(sc).play()
+    assert not [r for r in caplog.records if "not whole ticks" in r.getMessage()]

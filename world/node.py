@@ -259,6 +259,7 @@ class WorldNode:
         self.states: dict[int, bytes] = {}
         self.states_resent = 0
         self.conflicting_commands: Counter[int] = Counter()
+        self.other_clock: set[int] = set()
         self.command_payloads: dict[int, bytes] = {}
         self.builder = RunBuilder(scenario)
         self.reach = interaction_reach(scenario)
@@ -375,6 +376,21 @@ class WorldNode:
             return
         self.commands[command.robot_id] = command
         self.command_payloads[command.robot_id] = item.payload
+        if self.options.mode == "lockstep" and not float(command.max_age).is_integer():
+            self._other_clock(command)
+
+    def _other_clock(self, command: Command) -> None:
+        """A lockstep robot gives its data's age in whole ticks; a fraction is a realtime robot's seconds
+        (its commands do not wait for its neighbours' poses): warn once per robot, the run goes on."""
+        if command.robot_id in self.other_clock:
+            return
+        self.other_clock.add(command.robot_id)
+        text = (
+            f"robot {command.robot_id} gives its data's age as {command.max_age:g}, not whole ticks: it "
+            "runs --clock realtime, and this lockstep run will not equal the reference"
+        )
+        _LOG.warning(text)
+        self._log(text, level="warning")
 
     def _check_conflict(self, command: Command, payload: bytes) -> None:
         """A second command of a robot for the tick held, with other bytes than the first (a re-sent
