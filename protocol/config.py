@@ -166,8 +166,8 @@ def zenoh_config(
             ``DEFAULT_LEASE_S``.
 
     Raises:
-        ValueError: unknown mode, non-positive lease or a malformed override.
-        zenoh.ZError: an unreadable file, unknown key or invalid value.
+        ValueError: unknown mode, non-positive lease, a malformed override, an unreadable file, an
+            unknown key or an invalid value (``zenoh_reason`` of Zenoh's own message).
     """
     import zenoh
 
@@ -176,7 +176,10 @@ def zenoh_config(
     if lease_s is not None and not lease_s > 0:
         raise ValueError(f"lease must be positive, got {lease_s} s")
     if config_file is not None:
-        config = zenoh.Config.from_file(str(config_file))
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as error:
+            raise ValueError(f"config file {config_file}: {zenoh_reason(error)}") from None
     else:
         config = zenoh.Config()
         for key, value in SWARM_SETTINGS.items():
@@ -184,9 +187,9 @@ def zenoh_config(
     if mode is not None:
         config.insert_json5("mode", json.dumps(mode))
     if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        _insert(config, "connect/endpoints", json.dumps(list(connect)), "connect endpoint")
     if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        _insert(config, "listen/endpoints", json.dumps(list(listen)), "listen endpoint")
     elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
         # Zenoh's own default listens on every interface ([::]); a local swarm must not.
         config.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
@@ -197,8 +200,38 @@ def zenoh_config(
         config.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     for override in overrides:
         key, value = parse_override(override) if isinstance(override, str) else override
-        config.insert_json5(key, value)
+        _insert(config, key, value, f"override {key}:{value}")
     return config
+
+
+def _insert(config: zenoh.Config, key: str, value: str, what: str) -> None:
+    """``config.insert_json5(key, value)``; a refusal becomes a ValueError about ``what``."""
+    import zenoh
+
+    try:
+        config.insert_json5(key, value)
+    except zenoh.ZError as error:
+        raise ValueError(f"{what}: {zenoh_reason(error)}") from None
+
+
+def zenoh_reason(error: Exception) -> str:
+    """Zenoh's message for ``error`` in one line: without its Rust source location and its parsers'
+    debug wrapping (``Str(...)``, ``Json5Err(Message { msg: ... })``), with a hint where JSON5 wanted a
+    quoted string."""
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(error))
+    if message := re.search(
+        r'msg: "(.*?)"(?:, location: Some\(Location \{ line: (\d+), column: (\d+))?', text
+    ):
+        text = message.group(1).encode().decode("unicode_escape")
+        if message.group(2):
+            text += f" (line {message.group(2)}, column {message.group(3)})"
+    elif quoted := re.fullmatch(r'Str\("(.*)"\)', text):
+        text = quoted.group(1)
+    if "expected array, boolean, null, number, object, or string" in text:
+        where = re.search(r"--> (\d+):(\d+)", text)
+        at = f" at line {where.group(1)}, column {where.group(2)}" if where else ""
+        return f'not a JSON5 value{at} (strings need quotes, e.g. "peer")'
+    return " ".join(text.split())
 
 
 class ZenohSetupError(Exception):
@@ -207,10 +240,9 @@ class ZenohSetupError(Exception):
 
 
 def zenoh_setup_error(error: Exception, what: str) -> ZenohSetupError:
-    """``error`` (Zenoh's, or a ValueError of ours) as a ``ZenohSetupError`` about ``what``, without the
-    Rust source location Zenoh appends to its messages."""
-    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(error))
-    return ZenohSetupError(f"{what}: {text}")
+    """``error`` (Zenoh's, or a ValueError of ours) as a ``ZenohSetupError`` about ``what``, in one line
+    (``zenoh_reason``)."""
+    return ZenohSetupError(f"{what}: {zenoh_reason(error)}")
 
 
 def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:

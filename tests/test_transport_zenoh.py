@@ -103,7 +103,7 @@ def test_overrides_win_and_values_may_contain_colons():
     for bad in ("no-colon", ":value"):
         with pytest.raises(ValueError, match="KEY:VALUE"):
             parse_override(bad)
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ValueError, match="override no/such/key:1: unknown key"):
         zenoh_config(overrides=["no/such/key:1"])
 
 
