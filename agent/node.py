@@ -335,6 +335,7 @@ class RobotNode:
         belief: the robot's own position as this tick's command uses it, m (``Alterations.believed``).
         told: the position this tick's pose tells the swarm, m (``Alterations.published``).
         commanding: set once the robot has sent its first command (it has joined a running swarm).
+        gave_up: the node stopped because the world had been gone for its world timeout.
         asked_again: the world has re-sent the state of the tick under way (our command is late): the
             robot retries at once instead of after its own, possibly backed-off, retry delay.
         taken: the state the robot last took up; a newer one replacing another it never took up (a
@@ -366,6 +367,7 @@ class RobotNode:
         self.events: Inbox[Sample | LivelinessEvent] = Inbox()
         self.stopping = asyncio.Event()
         self.stop_reason = ""
+        self.gave_up = False
         self.world_gone_since: float | None = None
         self.state: SensedState | None = None
         self.taken: SensedState | None = None
@@ -578,7 +580,8 @@ class RobotNode:
         self._drain()
         gone = self.world_gone_since
         if gone is not None and time.monotonic() - gone > self.options.world_timeout_s:
-            self.stop(f"the world has been gone for more than {self.options.world_timeout_s} s")
+            self.gave_up = True
+            self.stop(f"the world has been gone for more than {self.options.world_timeout_s:g} s")
 
     # --- the tick --------------------------------------------------------------------------------------
 

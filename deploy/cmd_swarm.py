@@ -71,7 +71,8 @@ def add_parsers(subparsers: Any) -> None:
         help="run one robot process",
         description="One robot: fetches the scenario from the world, publishes its pose, listens to its "
         "neighbours and sends its NSB velocity every tick. Exits when the world stops the swarm, on "
-        "SIGTERM/SIGINT, or when the world has been gone for --world-timeout seconds.",
+        "SIGTERM/SIGINT (exit code 0), or when the world has been gone for --world-timeout seconds "
+        "(exit code 1, saying so).",
     )
     agent.add_argument("--id", type=counting_from(0), required=True, metavar="I", help="robot id, 0 <= I < N")
     agent.add_argument(
@@ -104,7 +105,8 @@ def add_parsers(subparsers: Any) -> None:
         "world",
         help="run the world process",
         description="The world: serves the scenario, waits for the robots, runs the ticks, integrates, "
-        "records and writes the run directory (same layout as simulate, plus world.json).",
+        "records and writes the run directory (same layout as simulate, plus world.json), then prints "
+        "simulate's summary of the run.",
     )
     add_scenario_arguments(world)
     world.add_argument("--out", metavar="DIR", help="run directory to write at the end")

@@ -105,6 +105,9 @@ def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAUL
                 return EXIT_BAD_INPUT
             finally:
                 trim.cancel()
+            if node.gave_up:
+                print(f"robot {options.robot_id}: {reason}: giving up", file=sys.stderr)
+                return EXIT_ERROR
             _LOG.info("robot %d stopped: %s", options.robot_id, reason)
             return EXIT_OK
 
@@ -248,6 +251,8 @@ def run_world(
     seed = faults.seed if faults.applied else None
 
     async def main() -> int:
+        if out_dir is None:
+            print("world: no --out: this run will not be written", file=sys.stderr)
         with contextlib.ExitStack() as stack:
             try:
                 sinks = _sinks(stack, scenario, out_dir, live_port)
@@ -273,7 +278,16 @@ def run_world(
 
         ages = staleness(result.run)
         if out_dir is not None:
-            write_world_result(result, out_dir, ages)
+            from nsb_swarm.deploy.cmd_simulate import simulate_summary
+
+            metrics = write_world_result(result, out_dir, ages)
+            print(simulate_summary(metrics, str(out_dir)), flush=True)
+            misses = _deadline_misses(result.run)[0]
+            print(
+                f"  world: {result.ticks_per_s:.1f} ticks/s, {misses} deadline misses, "
+                f"ended: {result.stop_reason}",
+                flush=True,
+            )
         warnings = [fell_behind(ages)]
         if options.mode == "realtime":
             warnings.append(world_behind(result.tick_wall_s, options.realtime_factor / scenario.dt))
