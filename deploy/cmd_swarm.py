@@ -135,7 +135,8 @@ def add_parsers(subparsers: Any) -> None:
         "router",
         help="run a Zenoh router session",
         description="A Zenoh session in router mode (for client topologies and "
-        "for joining hosts), whatever a --config file's mode; serves until SIGTERM or SIGINT.",
+        "for joining hosts), whatever a --config file's mode (a --cfg mode:... would still win); serves "
+        "until SIGTERM or SIGINT.",
     )
     from nsb_swarm.protocol.config import add_zenoh_arguments
 
@@ -447,7 +448,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
         world_args += ["--live", str(args.live)]
     started = time.monotonic()
     extra = ["--lease", str(args.lease), "--event-loop", args.event_loop]
-    with Swarm(run_id=args.run, topology=args.topology, extra=extra) as swarm:
+    with launch_manifest(Path(args.out)) as manifest, Swarm(args.run, args.topology, extra=extra) as swarm:
         try:
             if args.topology == "router":
                 swarm.start_router()
@@ -457,7 +458,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
             return 1
         for i in range(scenario.n_robots):
             swarm.start_agent(i, agent_args)
-        swarm.write_manifest(Path(args.out) / "launch.json")
+        swarm.write_manifest(manifest)
         if not args.quiet:
             print(
                 f"launcher: run {swarm.run_id}: world and {scenario.n_robots} robots started in "
@@ -523,6 +524,29 @@ def _raise_terminated(signum: int, frame) -> None:
 
 def _signal_of(stop: BaseException) -> signal.Signals:
     return signal.SIGTERM if isinstance(stop, _TerminatedError) else signal.SIGINT
+
+
+@contextlib.contextmanager
+def launch_manifest(out: Path):
+    """Yield the path of ``out/launch.json`` for the launcher to write; on the way out, if the world wrote
+    no run (``world.json`` unchanged: the swarm did not join, or it was stopped first), put back the
+    launch.json that was there (or remove the new one), so that the directory keeps the run it held."""
+    manifest, world_json = out / "launch.json", out / "world.json"
+    earlier = manifest.read_bytes() if manifest.is_file() else None
+    earlier_run = _file_stamp(world_json)
+    try:
+        yield manifest
+    finally:
+        if _file_stamp(world_json) == earlier_run:
+            if earlier is None:
+                manifest.unlink(missing_ok=True)
+            else:
+                manifest.write_bytes(earlier)
+
+
+def _file_stamp(path: Path) -> tuple[int, int] | None:
+    """A file's (modification time in ns, size), None if there is none: whether it was written since."""
+    return (path.stat().st_mtime_ns, path.stat().st_size) if path.is_file() else None
 
 
 def _supervise(swarm, world) -> int:

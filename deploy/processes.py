@@ -57,9 +57,13 @@ def run_event_loop(main: Callable[[], Coroutine[Any, Any, int]], event_loop: str
     return asyncio.run(main())
 
 
+SIGNALS = ("SIGTERM", "SIGINT")
+"""The signals that stop a node (by name, as its stop reason)."""
+
+
 def _on_signals(loop: asyncio.AbstractEventLoop, stop: Callable[[str], None]) -> None:
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop, sig.name)
+    for name in SIGNALS:
+        loop.add_signal_handler(getattr(signal, name), stop, name)
 
 
 def _open_transport(config, qos_mode: str, robot_id: int | None = None, fault_seed: int | None = None):
@@ -164,8 +168,8 @@ class TickFile:
 
 
 def resume_recording(out_dir: Path):
-    """The recording a crashed world left as ``out_dir/run.mcap``, which is renamed ``run.<k>.mcap``
-    (k = 1, 2, ... the first free) so that the resumed world can write a new ``run.mcap``.
+    """The recording a crashed world left as ``out_dir/run.mcap`` (left in place: the resumed world's
+    recorder moves it aside with ``keep_crashed_recording`` once it has something to write).
 
     Raises:
         FileNotFoundError: there is no ``run.mcap`` to resume.
@@ -173,13 +177,18 @@ def resume_recording(out_dir: Path):
     """
     from nsb_swarm.world.recording import read_recording
 
+    return read_recording(Path(out_dir) / "run.mcap")
+
+
+def keep_crashed_recording(out_dir: Path) -> Path:
+    """Rename ``out_dir/run.mcap`` to ``run.<k>.mcap`` (k = 1, 2, ... the first free), so that a resumed
+    world can write a new ``run.mcap``; returns the new name."""
     path = Path(out_dir) / "run.mcap"
-    recording = read_recording(path)
     k = 1
     while (kept := path.with_name(f"run.{k}.mcap")).exists():
         k += 1
     path.rename(kept)
-    return recording
+    return kept
 
 
 def copy_recording(recording, recorder) -> None:
@@ -255,7 +264,7 @@ def run_world(
             print("world: no --out: this run will not be written", file=sys.stderr)
         with contextlib.ExitStack() as stack:
             try:
-                sinks = _sinks(stack, scenario, out_dir, live_port)
+                sinks = _sinks(stack, scenario, out_dir, live_port, keep_crashed=resume)
             except OSError as error:  # --out names a file, a directory it cannot write, a port taken
                 print(f"world: {error}", file=sys.stderr)
                 return EXIT_ERROR
@@ -276,18 +285,20 @@ def run_world(
                 return EXIT_JOIN_TIMEOUT
         from nsb_swarm.world.metrics import fell_behind, staleness, world_behind
 
+        stopped_early = result.run.steps == (result.resumed_from or 0) and result.stop_reason in SIGNALS
+        if stopped_early and out_dir is not None:
+            print(
+                f"world: stopped ({result.stop_reason}) before its first tick: nothing written to {out_dir}",
+                file=sys.stderr,
+            )
+            return EXIT_ERROR
         ages = staleness(result.run)
         if out_dir is not None:
             from nsb_swarm.deploy.cmd_simulate import simulate_summary
 
             metrics = write_world_result(result, out_dir, ages)
             print(simulate_summary(metrics, str(out_dir)), flush=True)
-            misses = _deadline_misses(result.run)[0]
-            print(
-                f"  world: {result.ticks_per_s:.1f} ticks/s, {misses} deadline misses, "
-                f"ended: {result.stop_reason}",
-                flush=True,
-            )
+            print(world_summary(result), flush=True)
         warnings = [fell_behind(ages)]
         if options.mode == "realtime":
             warnings.append(world_behind(result.tick_wall_s, options.realtime_factor / scenario.dt))
@@ -298,17 +309,29 @@ def run_world(
     return run_event_loop(main, event_loop)
 
 
-def _sinks(stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_port: int | None) -> list:
-    """The recorder and the live view the world feeds, closed by ``stack`` on every path out."""
+def _sinks(
+    stack: contextlib.ExitStack, scenario, out_dir: Path | None, live_port: int | None, keep_crashed: bool
+) -> list:
+    """The recorder and the live view the world feeds, closed by ``stack`` on every path out; with
+    ``keep_crashed`` the recorder, when it comes to be, first moves the crashed world's run.mcap aside
+    (a resume that fails before then leaves it in place, to be tried again)."""
     sinks = []
     if out_dir is not None:
         from nsb_swarm.world.recording import RunRecorder
 
+        if Path(out_dir).exists() and not Path(out_dir).is_dir():
+            raise NotADirectoryError(f"--out {out_dir} is a file, not a directory")
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise PermissionError(f"cannot write in the run directory {out_dir}")
         path, content = Path(out_dir) / "run.mcap", scenario.to_dict()
-        recorder = RecorderOnFirstTick(lambda: RunRecorder(path, content, scenario.params.stack))
+
+        def make() -> RunRecorder:
+            if keep_crashed:
+                keep_crashed_recording(out_dir)
+            return RunRecorder(path, content, scenario.params.stack)
+
+        recorder = RecorderOnFirstTick(make)
         sinks.append(stack.enter_context(recorder))
     if live_port is not None:
         from nsb_swarm.world.live import LiveView
@@ -348,6 +371,17 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
     }
     (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
     return metrics
+
+
+def world_summary(result) -> str:
+    """The world's line under ``simulate``'s summary: its rate, deadline misses, how many ticks had no
+    live robot, and why it ended."""
+    empty = int((result.run.extras["live"].sum(axis=1) == 0).sum()) if result.run.steps else 0
+    unmanned = f", {empty} of {result.run.steps} ticks with no live robot" if empty else ""
+    return (
+        f"  world: {result.ticks_per_s:.1f} ticks/s, {_deadline_misses(result.run)[0]} deadline misses"
+        f"{unmanned}, ended: {result.stop_reason}"
+    )
 
 
 def _whole(counters: dict[str, float]) -> dict[str, float | int]:

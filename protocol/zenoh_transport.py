@@ -65,19 +65,19 @@ def publisher_options(qos: StreamQoS) -> dict:
 def open_session(
     config: zenoh.Config, what: str = "the Zenoh session", client_wait_s: float = CLIENT_WAIT_S
 ) -> zenoh.Session:
-    """``zenoh.open(config)``; a client session that cannot connect yet is tried again every
-    ``_RETRY_S`` for ``client_wait_s`` seconds (saying so once; Ctrl-C ends the wait).
+    """``zenoh.open(config)``; a client session with endpoints to connect to that cannot connect yet is
+    tried again every ``_RETRY_S`` for ``client_wait_s`` seconds (saying so once; Ctrl-C ends the wait).
 
     Raises:
         ZenohSetupError: it could not open (an endpoint in use, nothing to connect to, ...), naming
             ``what`` could not.
     """
+    endpoints = ", ".join(json.loads(config.get_json("connect/endpoints")))
     try:
         return zenoh.open(config)
     except zenoh.ZError as error:
-        if json.loads(config.get_json("mode")) != "client" or client_wait_s <= 0:
+        if json.loads(config.get_json("mode")) != "client" or not endpoints or client_wait_s <= 0:
             raise zenoh_setup_error(error, f"cannot open {what}") from None
-    endpoints = ", ".join(json.loads(config.get_json("connect/endpoints")))
     _LOG.warning("nothing to connect to at %s yet: trying for %g s", endpoints, client_wait_s)
     give_up = time.monotonic() + client_wait_s
     with _interruptible():

@@ -9,11 +9,17 @@ import socket
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
+
+from nsb_swarm.deploy.cmd_swarm import launch_manifest
+from nsb_swarm.deploy.processes import world_summary
 
 CLI = [sys.executable, "-m", "nsb_swarm.deploy.cli"]
 SMALL = ["--case", "a", "--set", "robots.count=3", "--set", "run.horizon=1"]
+LOOPBACK = "tcp/127.0.0.1:0"
 
 
 def _nsb(*args: str) -> subprocess.CompletedProcess:
@@ -122,3 +128,68 @@ def test_an_agent_stopped_while_it_waits_for_a_world_exits_cleanly(signum):
         agent.wait()
     assert agent.returncode == 0, stderr
     assert "no scenario" not in stderr and "Traceback" not in stderr, stderr
+
+
+def test_a_world_stopped_before_its_first_tick_writes_nothing(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.mcap").write_bytes(b"an earlier run")
+    world = subprocess.Popen(
+        [*CLI, "world", *SMALL, "--run", "never-joined", "--out", str(out), "--listen", "tcp/127.0.0.1:0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(3.0)  # waiting for robots that never come
+        world.send_signal(signal.SIGTERM)
+        _, stderr = world.communicate(timeout=15)
+    finally:
+        world.kill()
+        world.wait()
+    assert world.returncode == 1, stderr
+    assert f"stopped (SIGTERM) before its first tick: nothing written to {out}" in stderr, stderr
+    assert sorted(path.name for path in out.iterdir()) == ["run.mcap"]
+    assert (out / "run.mcap").read_bytes() == b"an earlier run"
+
+
+def test_a_resume_that_fails_leaves_the_crashed_recording_in_place_to_try_again(tmp_path):
+    out = tmp_path / "run"
+    simulated = _nsb("simulate", *SMALL, "--out", str(out))
+    assert simulated.returncode == 0, simulated.stderr
+    before = (out / "run.mcap").read_bytes()
+    other = ["--case", "a", "--set", "robots.count=4", "--set", "run.horizon=1"]
+    resumed = _nsb("world", *other, "--run", "r", "--out", str(out), "--resume", "--listen", LOOPBACK)
+    assert resumed.returncode == 1 and "cannot resume the run" in resumed.stderr, resumed.stderr
+    assert (out / "run.mcap").read_bytes() == before and not (out / "run.1.mcap").exists()
+
+
+def test_a_launch_whose_world_writes_no_run_leaves_the_earlier_run_and_its_launch_json(tmp_path):
+    """launch.json is written as the processes start (tools find the pids in it); when the world then
+    writes no run (its swarm did not join, or it was stopped first), the earlier one comes back."""
+    (tmp_path / "launch.json").write_text("the earlier launch")
+    (tmp_path / "world.json").write_text("the earlier run")
+    with launch_manifest(tmp_path) as manifest:
+        manifest.write_text("this launch")  # and then the swarm does not join
+    assert (tmp_path / "launch.json").read_text() == "the earlier launch"
+    with launch_manifest(tmp_path) as manifest:
+        manifest.write_text("this launch")
+        (tmp_path / "world.json").write_text("this run, written")
+    assert (tmp_path / "launch.json").read_text() == "this launch"
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    with launch_manifest(fresh) as manifest:
+        manifest.write_text("this launch")
+    assert not (fresh / "launch.json").exists()
+
+
+def test_the_world_summary_says_how_many_ticks_had_no_live_robot():
+    live = np.ones((10, 3), dtype=bool)
+    live[4:, :] = False  # every robot gone from tick 4 on
+    run = SimpleNamespace(steps=10, extras={"live": live, "deadline_miss": np.zeros((10, 3), dtype=bool)})
+    result = SimpleNamespace(run=run, ticks_per_s=12.0, stop_reason="horizon reached")
+    assert world_summary(result) == (
+        "  world: 12.0 ticks/s, 0 deadline misses, 6 of 10 ticks with no live robot, ended: horizon reached"
+    )
+    run.extras["live"][:] = True
+    assert "no live robot" not in world_summary(result)

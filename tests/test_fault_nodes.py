@@ -21,7 +21,7 @@ from nsb_swarm.agent.node import (
     RobotNode,
     on_the_clock,
 )
-from nsb_swarm.deploy.processes import TickFile, copy_recording, resume_recording
+from nsb_swarm.deploy.processes import TickFile, copy_recording, keep_crashed_recording, resume_recording
 from nsb_swarm.deploy.schedule import (
     BiasVelocityParams,
     DownParams,
@@ -778,6 +778,7 @@ async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchang
     # The crash comes as tick 25 is announced: tick 24 was integrated, but a tick's record is written
     # once the next tick's states are out, so the file ends with tick 23 and the run resumes at 24.
     recording = resume_recording(tmp_path)
+    keep_crashed_recording(tmp_path)
     assert (tmp_path / "run.1.mcap").exists() and recording.ticks.tolist() == list(range(24))
     with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as again:
         copy_recording(recording, again)
@@ -942,6 +943,7 @@ def test_resume_recording_keeps_each_crashed_file_under_the_next_free_name(tmp_p
         with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as recorder:
             recorder.log(0.0, f"crash {k}")
         assert resume_recording(tmp_path).logs[0].text == f"crash {k}"
+        assert keep_crashed_recording(tmp_path) == tmp_path / f"run.{k}.mcap"
         assert (tmp_path / f"run.{k}.mcap").exists() and not (tmp_path / "run.mcap").exists()
     with pytest.raises(FileNotFoundError):
         resume_recording(tmp_path)

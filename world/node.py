@@ -328,7 +328,8 @@ class WorldNode:
             try:
                 await self._stop_swarm("the run is over")
             finally:
-                self._write_records()
+                if self.tick > first:  # stopped before its first tick, a world has nothing to record
+                    self._write_records()
         wall = time.monotonic() - joined
         return WorldResult(
             run=self.builder.build(),
