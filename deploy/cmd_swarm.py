@@ -163,9 +163,11 @@ def add_parsers(subparsers: Any) -> None:
     )
     launch.add_argument(
         "--mode",
+        "--clock",
+        dest="mode",
         choices=CLOCKS,
         default="lockstep",
-        help="lockstep or realtime (see `world --help`, --clock; default: lockstep)",
+        help="lockstep or realtime (the world's and agents' --clock, see `world --help`; default: lockstep)",
     )
     _add_world_timing(
         launch,

@@ -186,6 +186,10 @@ def zenoh_config(
             config.insert_json5(key, json.dumps(value))
     if mode is not None:
         config.insert_json5("mode", json.dumps(mode))
+    for endpoint in connect:
+        check_endpoint(endpoint, connecting=True)
+    for endpoint in listen:
+        check_endpoint(endpoint, connecting=False)
     if connect:
         _insert(config, "connect/endpoints", json.dumps(list(connect)), "connect endpoint")
     if listen:
@@ -202,6 +206,30 @@ def zenoh_config(
         key, value = parse_override(override) if isinstance(override, str) else override
         _insert(config, key, value, f"override {key}:{value}")
     return config
+
+
+_IP_ENDPOINT = re.compile(r"(?:tcp|udp|tls|quic)/(?P<host>.+):(?P<port>\d+)(?:[?#].*)?")
+"""An endpoint of the IP protocols: ``proto/HOST:PORT``, maybe followed by ``?metadata`` or ``#config``."""
+
+
+def check_endpoint(endpoint: str, connecting: bool) -> None:
+    """Refuse an IP endpoint (tcp, udp, tls, quic) without a port or with one out of range, which Zenoh
+    takes without a word and then never connects to (a peer keeps trying, silently); ``connecting``:
+    port 0 (a free port, for listening) cannot be connected to. Other protocols are left to Zenoh.
+
+    Raises:
+        ValueError: saying what is wrong with ``endpoint``.
+    """
+    protocol = endpoint.partition("/")[0]
+    if protocol not in ("tcp", "udp", "tls", "quic"):
+        return
+    what = "connect" if connecting else "listen"
+    match = _IP_ENDPOINT.fullmatch(endpoint)
+    if match is None:
+        raise ValueError(f"{what} endpoint {endpoint}: expected {protocol}/HOST:PORT")
+    port = int(match["port"])
+    if not (1 if connecting else 0) <= port <= 65535:
+        raise ValueError(f"{what} endpoint {endpoint}: port {port} is not one to {what} to")
 
 
 def _insert(config: zenoh.Config, key: str, value: str, what: str) -> None:
