@@ -332,7 +332,7 @@ def test_recording_of_a_sigkilled_world_holds_every_tick_up_to_the_last_flush(tm
     """run.mcap is readable after the world dies mid-run, and what it holds is the reference's run."""
     from nsb_swarm.world.recording import read_recording
 
-    settings = [*SMALL, "run.horizon=60.0"]
+    settings = [*SMALL, "run.horizon=600.0"]  # 6000 ticks: well beyond the kill on a fast machine too
     with launched(launch_argv(tmp_path, "a", settings, TOLERANT)) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
         time.sleep(4.0)
