@@ -176,7 +176,8 @@ def test_a_launcher_killed_outright_takes_its_swarm_with_it(tmp_path):
 def test_sigstopped_robot_is_noticed_within_its_lease(tmp_path):
     lease = 1.0
     victim = 2
-    with launched(launch_argv(tmp_path, "a", [*SMALL, "run.horizon=60.0"], ["--lease", str(lease)])) as proc:
+    settings = [*SMALL, "run.horizon=200.0"]  # 2000 ticks: still running at the SIGSTOP on a fast machine
+    with launched(launch_argv(tmp_path, "a", settings, ["--lease", str(lease)])) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
         pid = manifest["pids"][f"robot {victim}"]
         time.sleep(3.0)
