@@ -477,9 +477,10 @@ def _unusable_launch(args: argparse.Namespace, n: int) -> str:
     """Why ``launch`` cannot run as asked ('' if it can): ``--out`` names a file, or the faults file is
     unusable or names robots beyond the swarm's ``n``. Process faults it holds are announced as skipped."""
     from nsb_swarm.deploy.schedule import ScheduleError
+    from nsb_swarm.world.rundir import file_in_the_way
 
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        return f"--out {args.out} is a file, not a directory"
+    if problem := file_in_the_way(args.out):
+        return problem
     try:
         schedule = _faults(args)
     except ScheduleError as error:

@@ -96,13 +96,14 @@ def _read_run_dir(command: str, directory: str) -> Run | None:
 def run_plot(args: argparse.Namespace) -> int:
     """The ``plot`` command; returns the exit code (2 when DIR is not a run directory)."""
     from nsb_swarm.world.figures import save_figures
+    from nsb_swarm.world.rundir import file_in_the_way
 
     run = _read_run_dir("plot", args.dir)
     if run is None:
         return 2
     out = Path(args.out) if args.out else Path(args.dir) / "plots"
-    if out.exists() and not out.is_dir():
-        print(f"nsb-swarm plot: --out {out} is a file, not a directory", file=sys.stderr)
+    if problem := file_in_the_way(out):
+        print(f"nsb-swarm plot: {problem}", file=sys.stderr)
         return 2
     for path in save_figures(run, out):
         print(f"wrote {path}")

@@ -318,9 +318,10 @@ def _sinks(
     sinks = []
     if out_dir is not None:
         from nsb_swarm.world.recording import RunRecorder
+        from nsb_swarm.world.rundir import file_in_the_way
 
-        if Path(out_dir).exists() and not Path(out_dir).is_dir():
-            raise NotADirectoryError(f"--out {out_dir} is a file, not a directory")
+        if problem := file_in_the_way(out_dir):
+            raise NotADirectoryError(problem)
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise PermissionError(f"cannot write in the run directory {out_dir}")

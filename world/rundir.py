@@ -23,6 +23,13 @@ from nsb_swarm.world.scenario import Scenario
 _EXTRA = "extra_"
 
 
+def file_in_the_way(out: str | Path) -> str | None:
+    """Why the directory ``out`` (an ``--out``) cannot be written because a file stands there, or None."""
+    if Path(out).exists() and not Path(out).is_dir():
+        return f"--out {out} is a file, not a directory"
+    return None
+
+
 def write_run(run: Run, out_dir: str | Path, plot: bool = True) -> dict[str, Any]:
     """Write a run directory (created if needed).
 
