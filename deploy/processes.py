@@ -446,10 +446,12 @@ def _deadline_misses(run) -> tuple[int, int]:
 
 def _listening(config) -> str:
     """Where a session of ``config`` listens, as its configuration says."""
+    from nsb_swarm.protocol.config import endpoint_port
+
     endpoints = json.loads(config.get_json("listen/endpoints"))
     endpoints = endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints
     text = f"listening on {', '.join(endpoints) or 'nothing'}"
-    if any(e.split("#")[0].split("?")[0].endswith(":0") for e in endpoints):
+    if any(endpoint_port(e) == 0 for e in endpoints):
         text += " (port 0: the system picks one, which nobody is told; give --listen tcp/HOST:PORT)"
     return text
 

@@ -208,8 +208,14 @@ def zenoh_config(
     return config
 
 
-_IP_ENDPOINT = re.compile(r"(?:tcp|udp|tls|quic)/(?P<host>.+):(?P<port>\d+)(?:[?#].*)?")
-"""An endpoint of the IP protocols: ``proto/HOST:PORT``, maybe followed by ``?metadata`` or ``#config``."""
+_PORTED = re.compile(r"[^/]+/(?P<host>.+):(?P<port>\d+)(?:[?#].*)?")
+"""An endpoint with a port: ``proto/HOST:PORT``, maybe followed by ``?metadata`` or ``#config``."""
+
+
+def endpoint_port(endpoint: str) -> int | None:
+    """The port of an endpoint of the form ``proto/HOST:PORT[?metadata][#config]``, None if it has none."""
+    match = _PORTED.fullmatch(endpoint)
+    return None if match is None else int(match["port"])
 
 
 def check_endpoint(endpoint: str, connecting: bool) -> None:
@@ -224,10 +230,9 @@ def check_endpoint(endpoint: str, connecting: bool) -> None:
     if protocol not in ("tcp", "udp", "tls", "quic"):
         return
     what = "connect" if connecting else "listen"
-    match = _IP_ENDPOINT.fullmatch(endpoint)
-    if match is None:
+    port = endpoint_port(endpoint)
+    if port is None:
         raise ValueError(f"{what} endpoint {endpoint}: expected {protocol}/HOST:PORT")
-    port = int(match["port"])
     if not (1 if connecting else 0) <= port <= 65535:
         raise ValueError(f"{what} endpoint {endpoint}: port {port} is not one to {what} to")
 
