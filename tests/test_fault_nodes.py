@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 
+import nsb_swarm.agent.node as node_module
 from nsb_swarm.agent.node import (
     AgentOptions,
     Alterations,
@@ -146,6 +147,14 @@ class Harness:
         return result
 
 
+@pytest.fixture(params=["one by one", "at once"])
+def pose_intake(request, monkeypatch):
+    """Robots take in their neighbours' poses one by one (what four robots do), or every run of two
+    poses or more at once (what robots of a big swarm do, ``POSE_BATCH``)."""
+    if request.param == "at once":
+        monkeypatch.setattr(node_module, "POSE_BATCH", 2)
+
+
 def recomputed(scenario, positions: np.ndarray) -> np.ndarray:
     """Every robot's command from ``positions`` (N, 2), as a robot process computes it with no fault."""
     return per_robot_output(scenario, positions).u
@@ -268,6 +277,7 @@ def test_a_node_with_message_faults_needs_a_faulty_transport():
 # --- lockstep under message faults -------------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("pose_intake")
 async def test_lost_states_poses_and_commands_are_recovered_and_the_run_is_unchanged():
     sc = scenario()
     events = [
@@ -304,6 +314,7 @@ async def test_a_robot_the_world_asks_again_retries_at_once_and_misses_nothing()
     assert np.array_equal(result.run.positions, simulate(sc).positions)
 
 
+@pytest.mark.usefixtures("pose_intake")
 @pytest.mark.parametrize(
     "spec",
     [
@@ -322,16 +333,22 @@ async def test_retimed_and_copied_messages_leave_the_lockstep_run_unchanged(spec
     assert sum(c[f"fault.0-{kind}.pose.{counter}"] for c in result.robot_counters.values()) > 0
 
 
+@pytest.mark.usefixtures("pose_intake")
 async def test_truncated_payloads_are_counted_invalid_one_for_one():
     sc = scenario(horizon=3.0)
     events = [
         event("corrupt", 0.5, 2.5, range(ROBOTS), CorruptSpec(p=0.3, mode="truncate", streams="state")),
         event("corrupt", 0.5, 2.5, [], CorruptSpec(p=0.3, mode="truncate", streams="command"), True, 1),
+        event("corrupt", 0.5, 2.5, [1], CorruptSpec(p=0.3, mode="truncate", streams="pose"), entry=2),
     ]
     result = await Harness(sc, events).play()
     assert np.array_equal(result.run.positions, simulate(sc).positions)
     for counters in result.robot_counters.values():
         assert counters["state.invalid"] == counters["fault.0-corrupt.state.corrupted"] > 0
+    # Robot 1 truncates poses as they reach it; its own pose's echo among them is never read.
+    robot_1 = result.robot_counters[1]
+    assert 0 < robot_1["pose.invalid"] <= robot_1["fault.2-corrupt.pose.corrupted"]
+    assert all(result.robot_counters[i]["pose.invalid"] == 0 for i in (0, 2, 3))
     assert (
         result.stats["command"]["invalid"] == result.fault_counters["fault.1-corrupt.command.corrupted"] > 0
     )
@@ -374,6 +391,7 @@ WRITERS = pytest.mark.parametrize("writer", [encode, written_with_integers], ids
 
 
 @WRITERS
+@pytest.mark.usefixtures("pose_intake")
 async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody(writer):
     sc = scenario(horizon=2.0)
     # A flipped byte in the tick that still decodes: from the far future, on the clock of tick 10.
@@ -436,6 +454,7 @@ async def test_a_control_law_answer_that_is_no_valid_command_costs_a_retry_not_t
 
 
 @WRITERS
+@pytest.mark.usefixtures("pose_intake")
 async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(writer):
     """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
     sc = scenario(horizon=2.0)
