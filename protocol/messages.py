@@ -310,6 +310,10 @@ RANGE_CHECK = "range"
 """``StreamStats.invalid_by_kind`` class of a message refused for a position beyond ``POSITION_BOUND_M``."""
 
 
+_WITHIN_BOUND = float(POSITION_BOUND_M).__gt__
+"""``v < POSITION_BOUND_M`` for a float v, as a one-argument function (False for a NaN)."""
+
+
 def plausible(position: np.ndarray) -> bool:
     """Whether ``position`` (metres, shape (2,)) is within ``POSITION_BOUND_M`` of the origin on both
     axes (checked on Python floats: a robot checks every pose it hears)."""
@@ -323,8 +327,10 @@ def plausible_xy(x: float, y: float) -> bool:
 
 def plausible_surroundings(state: SensedState) -> bool:
     """Whether a state's obstacle centres, safety distances and goal are all within ``POSITION_BOUND_M``
-    (on each axis): beyond it they can only be damage, and the control law acting on them overflows."""
-    return all(np.all(np.abs(a) < POSITION_BOUND_M) for a in (state.obstacles, state.d_o, state.goal))
+    (on each axis): beyond it they can only be damage, and the control law acting on them overflows.
+    Checked on Python floats (a robot checks every state it takes up; a NaN is never within)."""
+    values = [*state.obstacles.ravel().tolist(), *state.d_o.tolist(), *state.goal.tolist()]
+    return all(map(_WITHIN_BOUND, map(abs, values)))
 
 
 def encode(msg: Message) -> bytes:
