@@ -158,6 +158,12 @@ def summary(report: dict[str, Any], out: str, elapsed_s: float) -> str:
             )
     rec = total["recovery"]
     lines.append(f"  recovered in {rec['recovered']}/{n} seed(s); {_median(rec['recovery_s'])}")
+    unapplied = [len(seed["faults"]["not_applied"]) for seed in report["seeds"]]
+    if any(unapplied):
+        lines.append(
+            f"  faults never applied: {sum(unapplied)}, in {sum(map(bool, unapplied))}/{n} seed(s)"
+            " (report.json: seeds[].faults.not_applied)"
+        )
     lines.append(f"  every required invariant held: {'yes' if total['all_expected_hold'] else 'NO'}")
     lines.append(f"wrote {out}/report.json and {out}/report.png")
     return "\n".join(lines)

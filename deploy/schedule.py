@@ -63,6 +63,7 @@ from nsb_swarm.protocol.faults import (
     check_integer,
     check_real,
     check_streams,
+    first_tick,
 )
 from nsb_swarm.world.scenario import Scenario, ScenarioError, load_case, load_scenario
 
@@ -1143,14 +1144,15 @@ def _check_against_scenario(experiment: Experiment, lines: Mapping[str, int]) ->
         line = lines.get("experiment.overrides" if problem.file == "<overrides>" else "experiment.scenario")
         raise ScheduleError(experiment.file, line, "experiment.scenario", str(problem)) from None
     for entry in experiment.schedule.entries:
-        if entry.at.seconds(scenario.dt) >= scenario.horizon:
+        due = first_tick(entry.at.seconds(scenario.dt), scenario.dt)
+        if due >= scenario.steps:
             key = _time_key(entry.at, "at")
             raise ScheduleError(
                 experiment.file,
                 entry.line(key),
                 f"fault[{entry.index}]",
-                f"{key} = {entry.at.value:g} is not before the run's horizon of {scenario.horizon:g} s: "
-                "the fault would never happen",
+                f"{key} = {entry.at.value:g} is due at tick {due}, after the run's last tick "
+                f"{scenario.steps - 1} (horizon {scenario.horizon:g} s): the fault would never happen",
                 entry.index,
             )
     experiment.events(scenario)

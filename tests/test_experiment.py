@@ -518,3 +518,25 @@ def test_a_report_rebuilt_alone_covers_the_seeds_whose_runs_are_there(tmp_path):
     assert seeds_in(tmp_path) == (0, 2, 10)
     with pytest.raises(ValueError, match="no seed-<s> run directories"):
         seeds_in(tmp_path / "notes")
+
+
+def test_the_summary_says_when_a_fault_was_never_applied():
+    from nsb_swarm.deploy.cmd_experiment import summary
+
+    pending = [{"fault": "crash", "verb": "kill", "scheduled_t": 29.95, "scheduled_tick": 300}]
+    report = {
+        "provenance": {"experiment": {"name": "late"}},
+        "status": "completed",
+        "aggregate": {
+            "seeds": 2,
+            "runs_completed": {"faulty": 2, "control": 2},
+            "invariants": {},
+            "detection": {},
+            "recovery": {"recovered": 2, "recovery_s": {"n": 0}},
+            "all_expected_hold": True,
+        },
+        "seeds": [{"faults": {"not_applied": pending}}, {"faults": {"not_applied": []}}],
+    }
+    assert "faults never applied: 1, in 1/2 seed(s)" in summary(report, "out", 1.0)
+    report["seeds"][0]["faults"]["not_applied"] = []
+    assert "never applied" not in summary(report, "out", 1.0)

@@ -535,8 +535,28 @@ def experiment_error(text: str) -> ScheduleError:
         ('"run.horizon" = 20.0', '"run.horizon" = -1.0', 6, "experiment.scenario", "run.horizon"),
         ('"run.horizon" = 20.0', "run = { horizon = 20.0 }", 6, "experiment.overrides", "write dotted keys"),
         ("targets = [3]", "targets = [21]", 16, "fault[0]", "robot id(s) [21] outside 0..20"),
-        ("at = 5.0", "at = 20.0", 14, "fault[0]", "at = 20 is not before the run's horizon of 20 s"),
-        ("at = 5.0", "at_tick = 250", 14, "fault[0]", "at_tick = 250 is not before the run's horizon"),
+        (
+            "at = 5.0",
+            "at = 20.0",
+            14,
+            "fault[0]",
+            "at = 20 is due at tick 200, after the run's last tick 199",
+        ),
+        (
+            "at = 5.0",
+            "at_tick = 250",
+            14,
+            "fault[0]",
+            "at_tick = 250 is due at tick 250, after the run's last",
+        ),
+        # Before the horizon but after the last tick's time: no tick is ever due for it.
+        (
+            "at = 5.0",
+            "at = 19.95",
+            14,
+            "fault[0]",
+            "at = 19.95 is due at tick 200, after the run's last tick",
+        ),
     ],
 )
 def test_experiment_errors(old, new, line, where, reason):
@@ -545,6 +565,13 @@ def test_experiment_errors(old, new, line, where, reason):
     error = experiment_error(text.replace(old, new))
     assert (error.file, error.line, error.where) == ("exp.toml", line, where), str(error)
     assert reason in error.reason
+
+
+def test_a_fault_due_at_the_last_tick_is_taken():
+    text = EXPERIMENT.format(scenario="case:a", targets="[3]").replace("at = 5.0", "at = 19.9")
+    experiment = parse_experiment(textwrap.dedent(text), "exp.toml")
+    (event,) = experiment.events(experiment.load_scenario())
+    assert event.start_s == 19.9
 
 
 def test_an_experiment_needs_its_table_and_a_known_scenario():
