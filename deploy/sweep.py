@@ -83,6 +83,8 @@ def parse_param(text: str) -> Param:
     if not sep or not name or not spec.strip():
         raise SweepError(f"--param {text!r}: expected NAME=START:STOP:STEP or NAME=v1,v2,...")
     key = name if "." in name else f"controller.{name}"
+    if key == "run.seed":  # each point's runs take their seeds from --seed and --seeds
+        raise SweepError(f"--param {text!r}: the seeds are the sweep's own: use --seed S --seeds K")
     if "," not in spec and spec.count(":") == 2:
         values = _range(text, *spec.split(":"))
     else:

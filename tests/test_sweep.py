@@ -109,6 +109,7 @@ def test_lists_hold_toml_values() -> None:
         ("lambda_o=0:1:0.0001", f"10001 values, more than {MAX_VALUES}"),
         ("lambda_o=1,,2", "is not a TOML value"),
         ("preset=paper", "is not a TOML value"),
+        ("run.seed=1,2", "the seeds are the sweep's own: use --seed S --seeds K"),
     ],
 )
 def test_bad_params_are_refused_with_the_reason(text: str, message: str) -> None:
