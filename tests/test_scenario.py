@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import msgpack
 import numpy as np
@@ -286,10 +287,25 @@ def test_key_lines_follow_tables_and_dotted_keys():
 def test_key_not_written_points_at_its_table(tmp_path):
     lines = _with({"count = 4": "region = [0.0, 0.0, 1.0, 1.0]"})  # the default 21 robots do not fit
     path = _write(tmp_path, lines)
-    with pytest.raises(
-        ScenarioError, match=rf"^{path}:{lines.index('[robots]') + 1}: robots.count: could not place"
-    ):
+    where = rf"^{path}:{lines.index('[robots]') + 1}: robots.count: "
+    with pytest.raises(ScenarioError, match=where + r"21 robots at least 1 m apart cannot fit in the region"):
         load_scenario(path)
+
+
+@pytest.mark.parametrize(
+    "count, region, reason",
+    [
+        (10**11, [0, 0, 500, 500], "at most 10000 robots (the swarm term is pairwise: N^2 per step), got"),
+        (200_000, [0, 0, 300, 300], "at most 10000 robots"),
+        (21, [0, 0, 3, 3], "21 robots at least 1 m apart cannot fit in the region [0.0, 0.0, 3.0, 3.0]"),
+        (15, [0, 0, 3, 3], "could not place robot"),  # room for 20 by area, not when drawn one by one
+    ],
+)
+def test_a_swarm_too_big_for_its_region_is_refused_at_once(tmp_path, count, region, reason):
+    """A count no region could hold used to hang the drawing of start positions (minutes, or for ever)."""
+    lines = _with({"count = 4": f"count = {count}\nregion = {region}"})
+    with pytest.raises(ScenarioError, match=re.escape(reason)):
+        load_scenario(_write(tmp_path, lines))
 
 
 @pytest.mark.parametrize("case", CASES)

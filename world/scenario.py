@@ -15,7 +15,7 @@ horizon = 150.0                 # simulated time, s; a whole number of steps
 size = [500.0, 500.0]           # width and height; the arena spans [0, w] x [0, h]
 
 [robots]
-count = 21                      # N >= 1
+count = 21                      # 1 <= N <= 10000
 region = [0, 0, 500, 500]       # [xmin, ymin, xmax, ymax] where robots are drawn (default: the arena)
 positions = [[x, y], ...]       # explicit start positions instead of drawn ones (exactly N rows)
 contact_distance = 1.0          # two robots closer than this collide; drawn robots start this far apart
@@ -79,6 +79,10 @@ CASES = ("a", "b", "c", "d")
 
 DEFAULT_CASE = "a"
 """The scenario of the main demo."""
+
+MAX_ROBOTS = 10_000
+"""The most robots a scenario may have: every step of the swarm task is pairwise (N^2), and drawing
+start positions checks each candidate against every robot drawn so far."""
 
 DICT_FORMAT = 1
 """Version of the layout of Scenario.to_dict()."""
@@ -531,11 +535,22 @@ def unstable_gains(params: ControllerParams, dt: float) -> list[str]:
 # Seeded generation: rejection sampling, bounded tries per object.
 
 
+_FIRST_LOOK = 16
+"""``_first_fit`` checks this many candidates first, then four times as many each time: each candidate
+is checked against every object placed so far, and where there is room one of the first few fits."""
+
+
 def _first_fit(rng: np.random.Generator, box: np.ndarray, tries: int, fits) -> np.ndarray | None:
     """The first of ``tries`` uniform candidates in ``box`` for which ``fits`` (vectorised) is True."""
     candidates = rng.uniform(box[:2], box[2:], size=(tries, 2))
-    ok = np.flatnonzero(fits(candidates))
-    return candidates[ok[0]] if len(ok) else None
+    start, size = 0, _FIRST_LOOK
+    while start < tries:
+        batch = candidates[start : start + size]
+        ok = np.flatnonzero(fits(batch))
+        if len(ok):
+            return batch[ok[0]]
+        start, size = start + size, 4 * size
+    return None
 
 
 def _clear_of(points: np.ndarray, centres: np.ndarray, reach: np.ndarray) -> np.ndarray:
@@ -577,6 +592,16 @@ def place_obstacles(
             return k
         centres, radii = np.vstack([centres, centre]), np.append(radii, r)
     return centres, radii
+
+
+def room_for_robots(box: np.ndarray, contact: float) -> float:
+    """An upper bound on how many robots at least ``contact`` (m) apart have their centres in ``box``
+    [xmin, ymin, xmax, ymax]: their disks of radius contact / 2 are disjoint and lie within the box
+    grown by contact / 2 on every side (infinite for contact 0)."""
+    if contact <= 0:
+        return math.inf
+    width, height = box[2:] - box[:2]
+    return float((width + contact) * (height + contact) / (math.pi * contact**2 / 4))
 
 
 def place_robots(
@@ -721,13 +746,26 @@ def _read_robots(
     count = src.get("robots.count", "int", 21 if not src.has("robots.positions") else None)
     if count is not None and count < 1:
         raise src.error("robots.count", f"needs N >= 1 robot, got {count}")
+    if count is not None and count > MAX_ROBOTS:
+        raise src.error(
+            "robots.count",
+            f"at most {MAX_ROBOTS} robots (the swarm term is pairwise: N^2 per step), got {count}",
+        )
     if src.has("robots.positions"):
         robots = src.get("robots.positions", "points")
         if count is not None and len(robots) != count:
             raise src.error("robots.positions", f"{len(robots)} positions for count = {count} robots")
         _check_spacing(src, robots, contact)
     else:
-        robots = place_robots(rng, count, _region(src, "robots.region", arena), centres, d_o, contact, tries)
+        region = _region(src, "robots.region", arena)
+        room = room_for_robots(region, contact)
+        if count > room:
+            raise src.error(
+                "robots.count",
+                f"{count} robots at least {contact:g} m apart cannot fit in the region "
+                f"{region.tolist()} (room for at most {room:.0f})",
+            )
+        robots = place_robots(rng, count, region, centres, d_o, contact, tries)
         if isinstance(robots, int):
             raise src.error(
                 "robots.count",
