@@ -276,8 +276,10 @@ class SwarmTarget:
         return self.swarm.children[name].pid
 
     def signal_robots(self, robot_ids: Sequence[int], sig: signal.Signals) -> dict[int, int]:
-        """Send ``sig`` to each robot; returns robot id -> pid."""
-        pids = {i: self.pid(f"robot {i}") for i in robot_ids}
+        """Send ``sig`` to each robot whose process is still running; returns robot id -> pid of those
+        signalled (a process that has exited is not: its pid may be a zombie's, or another's by now)."""
+        children = {i: self.swarm.children[f"robot {i}"] for i in robot_ids}
+        pids = {i: child.pid for i, child in children.items() if child.process.is_alive()}
         for pid in pids.values():
             os.kill(pid, sig)
         return pids

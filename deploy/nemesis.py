@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from nsb_swarm.deploy.schedule import FaultEvent
+from nsb_swarm.deploy.schedule import FaultEvent, first_overlap
 
 RUNNER_FAULTS = ("crash", "pause", "leave", "restart", "world_crash", "net_drop")
 """The faults the runner applies; the processes apply every other one themselves."""
@@ -97,7 +97,7 @@ def plan(events: Sequence[FaultEvent], dt: float) -> list[Action]:
         dt: the scenario's step, seconds.
 
     Raises:
-        ValueError: two net_drop windows overlap (one kernel drop rule is in force at a time).
+        ValueError: two faults overlap that may not (``schedule.first_overlap``).
     """
     actions = []
     for index, event in enumerate(events):
@@ -108,17 +108,11 @@ def plan(events: Sequence[FaultEvent], dt: float) -> list[Action]:
         if end is not None:
             ends = None if event.end_s is None else due_tick(event.end_s, dt)
             actions.append(Action(ends, event.end_s, end, event, index))
-    _refuse_overlapping_drops([e for e in events if e.fault == "net_drop"])
+    clash = first_overlap(events)
+    if clash is not None:
+        first, second, why = clash
+        raise ValueError(f"{first.fault} entries {first.entry} and {second.entry} overlap: {why}")
     return sorted(actions, key=lambda a: (math.inf if a.tick is None else a.tick, a.index, a.verb in _ENDS))
-
-
-def _refuse_overlapping_drops(drops: list[FaultEvent]) -> None:
-    for first, second in zip(drops, drops[1:], strict=False):
-        if first.end_s is None or second.start_s < first.end_s:
-            raise ValueError(
-                f"net_drop entries {first.entry} and {second.entry} overlap: one kernel drop rule is in "
-                "force at a time"
-            )
 
 
 @dataclass(frozen=True)
@@ -144,7 +138,8 @@ class Target(Protocol):
     """What the nemesis acts on: the processes of a running swarm."""
 
     def signal_robots(self, robot_ids: Sequence[int], sig: signal.Signals) -> dict[int, int]:
-        """Send ``sig`` to each robot's process; returns robot id -> pid signalled."""
+        """Send ``sig`` to each robot's process that is still running; returns robot id -> pid signalled
+        (a robot whose process has exited is left out)."""
         ...
 
     def start_robot(self, robot_id: int) -> int:
@@ -228,7 +223,11 @@ class Nemesis:
         event, verb = action.event, action.verb
         if verb in _SIGNALS:
             pids = self.target.signal_robots(event.robot_ids, _SIGNALS[verb])
-            return {"signal": _SIGNALS[verb].name, "pids": {str(i): pid for i, pid in pids.items()}}
+            done = {"signal": _SIGNALS[verb].name, "pids": {str(i): pid for i, pid in pids.items()}}
+            gone = [i for i in event.robot_ids if i not in pids]
+            if gone:
+                done["error"] = f"robot(s) {gone} had already exited: not signalled"
+            return done
         if verb == START:
             return {"pids": {str(i): self.target.start_robot(i) for i in event.robot_ids}}
         if verb == CRASH_WORLD:

@@ -229,8 +229,9 @@ def detection(runner: Mapping[str, Any], world: Mapping[str, Any], live: np.ndar
 
     Returns:
         One dict per action: fault, verb, entry, ``what`` ("leave" or "rejoin"), and ``robots``, the
-        ``robot_latency`` of each robot; plus, for a world crash, the wall time from the kill until the
-        resumed world's first tick (``resumed_s``) and that tick.
+        ``robot_latency`` of each robot the action reached (not one whose process had already
+        exited); plus, for a world crash, the wall time from the kill until the resumed world's first
+        tick (``resumed_s``) and that tick.
     """
     clock = runner.get("clock", [])
     found = []
@@ -239,7 +240,10 @@ def detection(runner: Mapping[str, Any], world: Mapping[str, Any], live: np.ndar
         base = {"fault": fault, "verb": verb, "entry": record["entry"], "error": record.get("error")}
         if REMOVING.get(fault) == verb or RETURNING.get(fault) == verb:
             leaving = REMOVING.get(fault) == verb
-            robots = [robot_latency(record, i, world, live, clock, leaving) for i in record["robot_ids"]]
+            acted_on = [i for i in record["robot_ids"] if str(i) in record.get("pids", {str(i): None})]
+            if not acted_on:
+                continue  # every target had already exited: nothing left or came back
+            robots = [robot_latency(record, i, world, live, clock, leaving) for i in acted_on]
             found.append({**base, "what": "leave" if leaving else "rejoin", "robots": robots})
         elif fault == "world_crash":
             found.append({**base, "what": "world restart", **_resumed(record, clock)})

@@ -42,7 +42,7 @@ import math
 import re
 import sys
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1136,6 +1136,29 @@ def _expect(tree: Mapping[str, Any], file: str, lines: Mapping[str, int]) -> Exp
     return Expect(**table)
 
 
+def first_overlap(events: Sequence[FaultEvent]) -> tuple[FaultEvent, FaultEvent, str] | None:
+    """The first two faults whose windows overlap though they may not, and why; None if there are none.
+
+    Two ``net_drop`` windows may not overlap (one kernel drop rule is in force at a time), nor two
+    pauses of one robot (the first one's end would resume it in the middle of the second).
+    """
+    ordered = sorted(events, key=lambda event: event.start_s)
+    for i, first in enumerate(ordered):
+        for second in ordered[i + 1 :]:
+            if first.end_s is not None and second.start_s >= first.end_s:
+                continue
+            if first.fault == second.fault == "net_drop":
+                return first, second, "one kernel drop rule is in force at a time"
+            shared = sorted(set(first.robot_ids) & set(second.robot_ids))
+            if first.fault == second.fault == "pause" and shared:
+                return (
+                    first,
+                    second,
+                    f"the first pause's end would resume robot(s) {shared} during the second",
+                )
+    return None
+
+
 def _check_against_scenario(experiment: Experiment, lines: Mapping[str, int]) -> None:
     """Load the scenario (overrides included) and resolve the schedule for its swarm once."""
     try:
@@ -1155,4 +1178,16 @@ def _check_against_scenario(experiment: Experiment, lines: Mapping[str, int]) ->
                 f"{scenario.steps - 1} (horizon {scenario.horizon:g} s): the fault would never happen",
                 entry.index,
             )
-    experiment.events(scenario)
+    clash = first_overlap(experiment.events(scenario))
+    if clash is not None:
+        first, second, why = clash
+        entry = experiment.schedule.entries[second.entry]
+        ends = "on" if first.end_s is None else f"{first.end_s:g} s"
+        raise ScheduleError(
+            experiment.file,
+            entry.line(_time_key(entry.at, "at")),
+            f"fault[{second.entry}]",
+            f"{second.fault} from {second.start_s:g} s overlaps fault[{first.entry}] "
+            f"({first.fault} {first.start_s:g} s to {ends}): {why}",
+            second.entry,
+        )

@@ -106,21 +106,31 @@ def test_overlapping_kernel_drops_are_refused():
         plan(endless, DT)
 
 
+def test_overlapping_pauses_of_one_robot_are_refused_and_of_two_robots_taken():
+    pauses = [event("pause", 2.0, 7.0, robots=[1, 2], entry=0), event("pause", 3.0, 8.0, robots=[2], entry=1)]
+    with pytest.raises(ValueError, match=r"pause entries 0 and 1 overlap: .* resume robot\(s\) \[2\]"):
+        plan(pauses, DT)
+    apart = [event("pause", 2.0, 7.0, robots=[1], entry=0), event("pause", 3.0, 8.0, robots=[2], entry=1)]
+    after = [event("pause", 2.0, 3.0, robots=[1], entry=0), event("pause", 3.0, 8.0, robots=[1], entry=1)]
+    assert plan(apart, DT) and plan(after, DT)
+
+
 # --- the nemesis against a tick file -----------------------------------------------------------------
 
 
 class FakeTarget:
     """Records what the nemesis asks; robot i's pid is 1000 + i."""
 
-    def __init__(self, fail_on: str = "") -> None:
+    def __init__(self, fail_on: str = "", exited: tuple[int, ...] = ()) -> None:
         self.calls: list[tuple] = []
         self.fail_on = fail_on
+        self.exited = exited
 
     def signal_robots(self, robot_ids, sig):
         self.calls.append(("signal", tuple(robot_ids), sig))
         if self.fail_on == "signal":
             raise ProcessLookupError(3, "No such process")
-        return {i: 1000 + i for i in robot_ids}
+        return {i: 1000 + i for i in robot_ids if i not in self.exited}
 
     def start_robot(self, robot_id):
         self.calls.append(("start", robot_id))
@@ -195,6 +205,42 @@ def test_world_and_kernel_actions_reach_the_target_and_failures_are_recorded():
     failing = Nemesis(plan([event("crash", 0.0)], DT), FakeTarget(fail_on="signal"))
     (record,) = failing.poll(TickReading(0, 0.0, 0.0))
     assert record["error"].startswith("ProcessLookupError") and "pids" not in record
+
+
+def test_a_signal_for_a_robot_that_has_exited_is_recorded_as_not_sent():
+    nemesis = Nemesis(plan([event("pause", 0.0, 1.0, robots=(1, 2))], DT), FakeTarget(exited=(1,)))
+    (stop,) = nemesis.poll(TickReading(0, 0.0, 0.0))
+    assert stop["pids"] == {"2": 1002} and stop["error"] == "robot(s) [1] had already exited: not signalled"
+
+
+def test_the_swarm_target_signals_only_processes_still_running():
+    """A crashed robot's process may be an unreaped zombie, whose pid still takes signals silently: the
+    runner recorded a pause of it as done and detected."""
+    import multiprocessing
+    from types import SimpleNamespace
+
+    from nsb_swarm.deploy.experiment import SwarmTarget
+    from nsb_swarm.deploy.launch import Child
+
+    context = multiprocessing.get_context("fork")
+    ended, running = (
+        context.Process(target=os._exit, args=(0,)),
+        context.Process(target=time.sleep, args=(30,)),
+    )
+    ended.start()
+    running.start()
+    try:
+        os.waitid(os.P_PID, ended.pid, os.WEXITED | os.WNOWAIT)  # exited, not reaped: a zombie
+        children = {f"robot {i}": Child(f"robot {i}", [], p) for i, p in ((1, ended), (2, running))}
+        target = SwarmTarget.__new__(SwarmTarget)
+        target.swarm = SimpleNamespace(children=children)
+        assert target.signal_robots([1, 2], signal.SIGTERM) == {2: running.pid}
+        running.join(timeout=10)
+        assert running.exitcode == -signal.SIGTERM
+    finally:
+        for process in (ended, running):
+            process.kill()
+            process.join(timeout=10)
 
 
 # --- ports of a process ------------------------------------------------------------------------------

@@ -154,6 +154,28 @@ def test_detection_lists_removals_rejoins_and_world_restarts():
     assert restart["resumed_tick"] == 28 and restart["resumed_s"] == pytest.approx(100.56 - 100.5)
 
 
+def test_detection_leaves_out_robots_whose_process_had_already_exited():
+    """A pause of robots 1 and 2 after robot 1 crashed reached robot 2 only: robot 1 neither left
+    again nor came back; an action that reached nobody is no detection at all."""
+    pause = {"entry": 1, "fault": "pause", "robot_ids": [1, 2], "tick": 30, "wall": 101.0}
+    runner = {
+        "clock": [],
+        "nemesis": {
+            "applied": [
+                {**pause, "verb": "stop", "pids": {"2": 502}, "error": "robot(s) [1] had already exited"},
+                {**pause, "verb": "cont", "pids": {"2": 502}, "tick": 40, "wall": 102.0},
+                {**pause, "robot_ids": [1], "verb": "stop", "pids": {}, "error": "robot(s) [1] had ..."},
+            ]
+        },
+    }
+    found = detection(runner, {"membership": []}, None)
+    assert [(d["what"], [r["robot"] for r in d["robots"]]) for d in found] == [
+        ("leave", [2]),
+        ("rejoin", [2]),
+    ]
+    assert found[0]["error"].startswith("robot(s) [1]")
+
+
 # --- recovery ----------------------------------------------------------------------------------------
 
 

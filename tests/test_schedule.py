@@ -567,6 +567,27 @@ def test_experiment_errors(old, new, line, where, reason):
     assert reason in error.reason
 
 
+@pytest.mark.parametrize(
+    "fault, reason",
+    [
+        ('fault = "pause"\nduration = 5.0', "pause from 3 s overlaps fault[0] (pause 2 s to 7 s): the first"),
+        ('fault = "net_drop"\nduration = 5.0\nparams = { p = 0.5 }', "one kernel drop rule is in force"),
+    ],
+)
+def test_overlapping_faults_that_may_not_overlap_are_refused_with_the_line(fault, reason):
+    """Two pauses of one robot (the first one's SIGCONT would end the second early) or two kernel drop
+    rules at once: refused when the file is read, at the second one's line."""
+    text = EXPERIMENT.format(scenario="case:a", targets="[3]").replace(
+        'at = 5.0\nfault = "crash"', "at = 2.0\n" + fault
+    )
+    second = "\n[[fault]]\nat = 3.0\n" + fault + "\ntargets = [3]\n"
+    if "net_drop" in fault:
+        text, second = text.replace("targets = [3]", 'targets = "world"'), second.replace("[3]", '"world"')
+    error = experiment_error(text + second)
+    assert (error.line, error.where) == (text.count("\n") + 3, "fault[1]"), str(error)
+    assert reason in error.reason
+
+
 def test_a_fault_due_at_the_last_tick_is_taken():
     text = EXPERIMENT.format(scenario="case:a", targets="[3]").replace("at = 5.0", "at = 19.9")
     experiment = parse_experiment(textwrap.dedent(text), "exp.toml")
