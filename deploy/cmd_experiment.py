@@ -89,7 +89,13 @@ def add_parsers(subparsers: Any) -> None:
 
 def run_experiment_command(args: argparse.Namespace) -> int:
     """The ``experiment`` command; returns the exit code."""
-    from nsb_swarm.deploy.experiment import RunOptions, report_experiment, run_experiment, seeds_in
+    from nsb_swarm.deploy.experiment import (
+        RunOptions,
+        check_runs_of,
+        report_experiment,
+        run_experiment,
+        seeds_in,
+    )
     from nsb_swarm.deploy.schedule import ScheduleError, load_experiment
     from nsb_swarm.world.scenario import ScenarioError
 
@@ -113,6 +119,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         seeds = experiment.run_seeds if args.seeds is None else tuple(range(args.seeds))
         if args.report_only:
             seeds = seeds_in(args.out) if args.seeds is None else seeds
+            check_runs_of(experiment, args.out, seeds)
             settings = {**_recorded_settings(args.out), "report_only": True}
             report = report_experiment(experiment, args.out, seeds, settings)
         else:

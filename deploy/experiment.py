@@ -149,6 +149,30 @@ def seeds_in(out: Path) -> tuple[int, ...]:
     return tuple(found)
 
 
+def check_runs_of(experiment: Experiment, out: Path, seeds: Sequence[int]) -> None:
+    """Check that ``out`` holds the runs of ``experiment`` for ``seeds`` before a report is rebuilt from
+    them: each seed's directory is there, and its faulty run was given the schedule the experiment
+    gives that seed.
+
+    Raises:
+        ValueError: a seed with no runs in ``out``, or a faulty run made of another schedule.
+    """
+    from nsb_swarm.deploy.schedule import faults_to_json
+
+    missing = [seed for seed in seeds if not seed_dir(out, seed).is_dir()]
+    if missing:
+        there = ", ".join(map(str, seeds_in(out))) if any(Path(out).glob("seed-*")) else "none"
+        raise ValueError(f"no runs of seed(s) {missing} in {out} (seeds there: {there})")
+    for seed in seeds:
+        given = seed_dir(out, seed) / "faulty" / "faults.json"
+        expected = faults_to_json(experiment.events(experiment.load_scenario(seed)), seed)
+        if given.is_file() and given.read_text() != expected:
+            raise ValueError(
+                f"{given} is not the schedule {experiment.file} gives seed {seed}: "
+                "were these runs made of another experiment file?"
+            )
+
+
 def plan_runs(
     experiment: Experiment, out: Path, seeds: Sequence[int], options: RunOptions = RunOptions()
 ) -> list[RunSpec]:

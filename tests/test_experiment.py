@@ -21,7 +21,15 @@ import pytest
 from matplotlib.image import imread
 
 from nsb_swarm.deploy.cli import main as cli_main
-from nsb_swarm.deploy.experiment import RunOptions, plan_runs, run_one, scenario_argv, seeds_in, toml_value
+from nsb_swarm.deploy.experiment import (
+    RunOptions,
+    check_runs_of,
+    plan_runs,
+    run_one,
+    scenario_argv,
+    seeds_in,
+    toml_value,
+)
 from nsb_swarm.deploy.nemesis import (
     CONT,
     CRASH_WORLD,
@@ -41,7 +49,14 @@ from nsb_swarm.deploy.nemesis import (
 )
 from nsb_swarm.deploy.netfaults import Capabilities, probe
 from nsb_swarm.deploy.scenario_args import parse_setting
-from nsb_swarm.deploy.schedule import DownParams, FaultEvent, NetDropParams, NoParams, parse_experiment
+from nsb_swarm.deploy.schedule import (
+    DownParams,
+    FaultEvent,
+    NetDropParams,
+    NoParams,
+    load_experiment,
+    parse_experiment,
+)
 from nsb_swarm.protocol.faults import DropSpec
 from nsb_swarm.world.scenario import load_case
 
@@ -417,6 +432,13 @@ def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survi
     assert rebuilt["seeds"] == report["seeds"] and rebuilt["aggregate"] == report["aggregate"]
     assert rebuilt["settings"] == {**report["settings"], "report_only": True}  # how the runs were made
     assert imread(tmp_path / "out" / "report.png").ndim == 3
+    # Not from seeds that never ran, nor from the runs of another schedule: refused, the report kept.
+    kept = (tmp_path / "out" / "report.json").read_bytes()
+    out = str(tmp_path / "out")
+    assert cli_main(["experiment", path, "--out", out, "--report-only", "--seeds", "2"]) == 2
+    other = write_experiment(tmp_path, "other", '[[fault]]\nat = 5.0\nfault = "crash"\ntargets = "30%"\n')
+    assert cli_main(["experiment", other, "--out", out, "--report-only"]) == 2
+    assert (tmp_path / "out" / "report.json").read_bytes() == kept
 
 
 @pytest.mark.network
@@ -564,6 +586,13 @@ def test_a_report_rebuilt_alone_covers_the_seeds_whose_runs_are_there(tmp_path):
     assert seeds_in(tmp_path) == (0, 2, 10)
     with pytest.raises(ValueError, match="no seed-<s> run directories"):
         seeds_in(tmp_path / "notes")
+
+
+def test_a_report_is_not_rebuilt_from_seeds_that_never_ran(tmp_path):
+    path = write_experiment(tmp_path, "crash", '[[fault]]\nat = 3.0\nfault = "crash"\ntargets = [1]\n')
+    (tmp_path / "out" / "seed-0").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"no runs of seed\(s\) \[1, 2\] in .* \(seeds there: 0\)"):
+        check_runs_of(load_experiment(path), tmp_path / "out", (0, 1, 2))
 
 
 def test_the_summary_says_when_a_fault_was_never_applied():
