@@ -45,10 +45,11 @@ def add_parsers(subparsers: Any) -> None:
     )
     simulate.add_argument(
         "--engine",
-        choices=("batch", "per-robot"),
-        default="batch",
-        help="batch: the whole swarm per controller call (fast); per-robot: one call per robot, as robot "
-        "processes do (identical results)",
+        choices=("auto", "batch", "per-robot"),
+        default="auto",
+        help="batch: the whole swarm per controller call (fast; needs a sensing range of at least the "
+        "safety margin); per-robot: one call per robot, as robot processes do (identical results); auto "
+        "(default): batch where it can",
     )
     simulate.set_defaults(func=run_simulate)
     reproduce = subparsers.add_parser(
@@ -67,14 +68,15 @@ def add_parsers(subparsers: Any) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """The ``simulate`` command; returns the exit code (2 for a bad scenario)."""
-    from nsb_swarm.world.reference import simulate
+    from nsb_swarm.world.reference import simulate, usable_engine
     from nsb_swarm.world.replay import record_run
     from nsb_swarm.world.rundir import write_run
     from nsb_swarm.world.scenario import ScenarioError
 
     try:
         scenario = scenario_from_args(args)
-        run = simulate(scenario, ProgressLine(f"simulate {scenario.name}"), engine=args.engine)
+        engine = usable_engine(scenario) if args.engine == "auto" else args.engine
+        run = simulate(scenario, ProgressLine(f"simulate {scenario.name}"), engine=engine)
     except (ScenarioError, ValueError) as error:
         print(f"nsb-swarm simulate: {error}", file=sys.stderr)
         return 2

@@ -29,7 +29,7 @@ import numpy as np
 
 from nsb_swarm.deploy.scenario_args import parse_setting
 from nsb_swarm.world.metrics import summarise
-from nsb_swarm.world.reference import simulate
+from nsb_swarm.world.reference import simulate, usable_engine
 from nsb_swarm.world.scenario import Scenario, ScenarioError, load_case, load_scenario
 
 MAX_VALUES = 1000
@@ -221,10 +221,7 @@ def run_job(job: tuple[ScenarioSource, int, dict[str, Any], int]) -> dict[str, A
     """
     source, index, point, seed = job
     scenario = _load(source, point, seed, f", seed {seed}")
-    # The batch engine needs every obstacle inside a safety distance to be sensed; the per-robot engine
-    # gives the same run without that condition, more slowly.
-    engine = "batch" if scenario.sensing_range >= scenario.safety_margin else "per-robot"
-    metrics = summarise(simulate(scenario, engine=engine))
+    metrics = summarise(simulate(scenario, engine=usable_engine(scenario)))
     return {"point": index, **point, "seed": seed, **run_row(metrics)}
 
 

@@ -56,6 +56,14 @@ def test_simulate_a_scenario_file(tmp_path):
     assert _strict_json(tmp_path / "run" / "metrics.json")["steps"] == 20
 
 
+def test_simulate_takes_the_per_robot_engine_where_the_batch_cannot_run(tmp_path):
+    path = tmp_path / "short-sight.toml"
+    path.write_text("[run]\ndt = 0.1\nhorizon = 1.0\n[robots]\ncount = 3\nsensing_range = 0.0\n")
+    assert _nsb("simulate", str(path), "--out", str(tmp_path / "run")).returncode == 0
+    refused = _nsb("simulate", str(path), "--out", str(tmp_path / "run"), "--engine", "batch")
+    assert refused.returncode == 2 and "use the per-robot engine" in refused.stderr
+
+
 def test_a_bad_scenario_exits_non_zero_with_the_message(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text("[run]\ndt = 0.1\n[robots]\ncuont = 3\n")

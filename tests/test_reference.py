@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nsb_swarm.agent.controller import swarm_velocities
-from nsb_swarm.world.reference import simulate
+from nsb_swarm.world.reference import simulate, usable_engine
 from nsb_swarm.world.run import MONITOR_FIELDS, RunBuilder, euler_step
 from nsb_swarm.world.rundir import read_metrics, read_run, write_run
 from nsb_swarm.world.scenario import load_case, parse_scenario
@@ -102,8 +102,10 @@ def test_progress_reports_every_step():
 def test_engine_errors():
     with pytest.raises(ValueError, match="unknown engine"):
         simulate(_crowded(), engine="gpu")
-    with pytest.raises(ValueError, match="use 'per-robot'"):
-        simulate(_crowded(**{"robots.sensing_range": 5.0}))
+    short_sight = _crowded(**{"robots.sensing_range": 5.0})
+    with pytest.raises(ValueError, match=r"robots.sensing_range \(5 m\) of at least obstacles.safety_margin"):
+        simulate(short_sight)
+    assert usable_engine(short_sight) == "per-robot" and usable_engine(_crowded()) == "batch"
 
 
 def test_run_directory_round_trip(tmp_path):

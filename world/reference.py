@@ -18,6 +18,14 @@ from nsb_swarm.world.scenario import Scenario
 
 ENGINES = ("batch", "per-robot")
 
+
+def usable_engine(scenario: Scenario) -> str:
+    """The faster engine that can run ``scenario``: the batch engine needs every obstacle within a
+    safety distance to be sensed (a sensing range of at least the safety margin); the per-robot engine
+    gives the same run without that condition, more slowly."""
+    return "batch" if scenario.sensing_range >= scenario.safety_margin else "per-robot"
+
+
 Progress = Callable[[int, int], None]
 """Called as progress(steps_done, steps_total) after every step."""
 
@@ -77,9 +85,10 @@ def simulate(scenario: Scenario, progress: Progress | None = None, engine: str =
     """
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; engines are {', '.join(ENGINES)}")
-    if engine == "batch" and scenario.sensing_range < scenario.safety_margin:
+    if engine == "batch" and usable_engine(scenario) != "batch":
         raise ValueError(
-            "the batch engine needs a sensing range of at least the safety margin: use 'per-robot'"
+            f"the batch engine needs robots.sensing_range ({scenario.sensing_range:g} m) of at least "
+            f"obstacles.safety_margin ({scenario.safety_margin:g} m): use the per-robot engine"
         )
     control = batch_output if engine == "batch" else per_robot_output
     builder = RunBuilder(scenario)
