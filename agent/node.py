@@ -59,7 +59,6 @@ from nsb_swarm.protocol.messages import (
     plausible_surroundings,
     plausible_xy,
     pose_fields,
-    pose_rows,
 )
 from nsb_swarm.protocol.stats import StreamStats
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport
@@ -245,26 +244,10 @@ class NeighbourTable:
         self.times[robot_id] = t
         return True
 
-    def update_many(self, robots: np.ndarray, ticks: np.ndarray, times: np.ndarray, xy: np.ndarray) -> int:
-        """``update`` for several robots at once (each at most once): robot ``robots[r]``'s pose of tick
-        ``ticks[r]`` at time ``times[r]``, position ``xy[r]``; returns how many were kept."""
-        newer = ticks > self.ticks[robots]
-        kept = robots[newer]
-        self.positions[kept] = xy[newer]
-        self.ticks[kept] = ticks[newer]
-        self.times[kept] = times[newer]
-        return int(kept.size)
-
     def missing(self, expected: np.ndarray, tick: int) -> np.ndarray:
         """Ids among ``expected`` whose pose of ``tick`` (or later) has not arrived."""
         return expected[self.ticks[expected] < tick]
 
-
-POSE_BATCH = 32
-"""A robot takes in a run of this many poses or more at once (``pose_rows``), fewer one by one: the
-batch's fixed cost is a few dozen numpy calls, which pay off from about 30 poses (ad hoc, on case a,
-one robot's tick with its caches flushed between ticks: 20 poses 111 against 82 us, 40 poses 131
-against 151 us, 99 poses 205 against 357 us)."""
 
 CLOCK_CHECK = "clock"
 """``StreamStats.invalid_by_kind`` class of a state or pose whose time is not its tick's."""
@@ -275,7 +258,7 @@ def on_the_clock(tick: int, t: float, dt: float) -> bool:
 
     A byte damaged in transit may still decode; in the tick it would make a state or pose from the far
     future, which would then shadow every genuine one. Tick and time are sent side by side, so such damage
-    shows here. Element-wise for arrays ``tick`` and ``t``.
+    shows here.
     """
     return abs(t - tick * dt) < dt / 2
 
@@ -585,49 +568,8 @@ class RobotNode:
             stats.dropped += 1  # an older or repeated pose
 
     def _drain(self) -> None:
-        """Fold in everything queued, in order; a run of ``POSE_BATCH`` or more poses in a row at once
-        (``_handle_poses``)."""
-        poses: list[Sample] = []
         for item in self.events.drain():
-            if self._is_pose(item):
-                poses.append(item)
-                continue
-            self._handle_pose_run(poses)
-            poses = []
             self._handle(item)
-        self._handle_pose_run(poses)
-
-    def _handle_pose_run(self, poses: list[Sample]) -> None:
-        """Fold in ``poses``, a run of them in a row: at once from ``POSE_BATCH`` on, else one by one."""
-        if len(poses) >= POSE_BATCH:
-            self._handle_poses(poses)
-            return
-        for item in poses:
-            self._handle_pose(item)
-
-    def _is_pose(self, item: Sample | LivelinessEvent) -> bool:
-        """Whether ``_handle`` would take ``item`` for a pose."""
-        return type(item) is Sample and item.key != self.state_key and item.key != self.keys.control
-
-    def _handle_poses(self, items: list[Sample]) -> None:
-        """``_handle_pose`` of each of ``items`` in turn, the poses written as ``encode`` writes them
-        read at once (``pose_rows``) when no robot has two of them (then their order cannot matter)."""
-        ids = [self.robot_of(item.key) for item in items]
-        if len(set(ids)) < len(ids):
-            for item in items:
-                self._handle_pose(item)
-            return
-        rows = pose_rows([item.payload for item in items], self.n, ids)
-        x, y = rows.position[:, 0], rows.position[:, 1]
-        taken = rows.read & on_the_clock(rows.tick, rows.t, self.scenario.dt) & plausible_xy(x, y)
-        for row in np.flatnonzero(~taken).tolist():
-            self._handle_pose(items[row])  # the full verdict, counted and said as before
-        read = np.flatnonzero(taken)
-        stats = self.stats["pose"]
-        stats.received += int(read.size)
-        robots = np.asarray(ids)[read]
-        kept = self.table.update_many(robots, rows.tick[read], rows.t[read], rows.position[read])
-        stats.dropped += int(read.size - kept)  # older or repeated poses
 
     async def _next_events(self, timeout: float, poses: int | None = None) -> None:
         """Wait (at most ``timeout`` s) for an event other than a pose, or for ``poses`` poses (None: any

@@ -55,9 +55,7 @@ __all__ = [
     "plausible",
     "plausible_xy",
     "pose_fields",
-    "pose_rows",
     "PoseFields",
-    "PoseRows",
 ]
 
 CONTROL_KINDS = ("start", "stop", "pause", "resume")
@@ -321,8 +319,8 @@ def plausible(position: np.ndarray) -> bool:
 
 
 def plausible_xy(x: float, y: float) -> bool:
-    """``plausible`` of the position (x, y), metres (element-wise for arrays x and y)."""
-    return (abs(x) < POSITION_BOUND_M) & (abs(y) < POSITION_BOUND_M)
+    """``plausible`` of the position (x, y), metres."""
+    return abs(x) < POSITION_BOUND_M and abs(y) < POSITION_BOUND_M
 
 
 def plausible_surroundings(state: SensedState) -> bool:
@@ -475,170 +473,6 @@ def pose_fields(payload: bytes | bytearray | memoryview, n_robots: int, robot_id
     if not (type(x) is float and type(y) is float and math.isfinite(x) and math.isfinite(y)):
         return None
     return tick, t, x, y, stamp
-
-
-@dataclass(frozen=True)
-class PoseRows:
-    """A batch of poses read by ``pose_rows``: ``read[r]`` says whether payload r was read, and then
-    ``tick[r]``, ``t[r]``, ``position[r]`` and ``stamp[r]`` are what ``pose_fields`` reads in it."""
-
-    read: np.ndarray
-    tick: np.ndarray
-    t: np.ndarray
-    position: np.ndarray
-    stamp: np.ndarray
-
-
-_POSE_HEAD = b"\x87\xa1v\x01\xa4type\xa4pose\xa8robot_id"
-"""How ``encode`` starts every pose: a map of 7 entries, ``v`` 1, ``type`` "pose", the ``robot_id`` key."""
-
-_UINT_WIDTH = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
-"""msgpack's unsigned integer formats, uint 8 to uint 64, and the width of the value that follows."""
-
-
-@dataclass(frozen=True)
-class _PoseLayout:
-    """Where the values of a pose sit in its bytes as ``encode`` writes it, for one pair of integer
-    formats. Attributes: ``size``, the payload's length; ``fixed``, the positions of the bytes every such
-    payload has, and ``template``, those bytes; ``integers``, a structured dtype over the whole payload
-    reading the robot id and the tick, and ``limits``, the bound each must stay below (a positive
-    fixint's byte is its value only below 0x80; msgpack carries up to 2**64, the protocol 2**63);
-    ``floats``, the positions of the 32 bytes of t, x, y and stamp (big-endian float 64s)."""
-
-    size: int
-    fixed: np.ndarray
-    template: np.ndarray
-    integers: np.dtype
-    limits: tuple[int, int]
-    floats: np.ndarray
-
-
-def _integer_parts(name: str, first: int) -> list[tuple[bytes | str, str]]:
-    """The parts of unsigned integer ``name`` in the format ``first`` (0: a positive fixint, the byte is
-    the value; else a uint format byte, then the big-endian value)."""
-    if first == 0:
-        return [(name, "u1")]
-    return [(bytes([first]), ""), (name, f">u{_UINT_WIDTH[first]}")]
-
-
-@functools.lru_cache(maxsize=32)
-def _pose_layout(rid_format: int, tick_format: int) -> _PoseLayout:
-    """The layout of a pose written by ``encode`` with its robot id and tick in the given formats (0
-    for a positive fixint, else the uint format byte)."""
-    parts = [(_POSE_HEAD, ""), *_integer_parts("robot_id", rid_format), (b"\xa4tick", "")]
-    parts += [*_integer_parts("tick", tick_format), (b"\xa1t\xcb", ""), ("t", ">f8")]
-    parts += [(b"\xa8position\x92\xcb", ""), ("x", ">f8"), (b"\xcb", ""), ("y", ">f8")]
-    parts += [(b"\xa5stamp\xcb", ""), ("stamp", ">f8")]
-    integers: dict[str, list] = {"names": [], "formats": [], "offsets": []}
-    fixed: list[int] = []
-    floats: list[int] = []
-    template = bytearray()
-    for part, fmt in parts:
-        at = len(template)
-        if not fmt:
-            fixed += range(at, at + len(part))
-            template += part
-            continue
-        template += bytes(np.dtype(fmt).itemsize)
-        if fmt == ">f8":
-            floats += range(at, at + 8)
-            continue
-        for key, value in zip(integers, (part, fmt, at), strict=True):
-            integers[key].append(value)
-    limits = tuple(0x80 if first == 0 else _INT_LIMIT for first in (rid_format, tick_format))
-    fixed_at = np.array(fixed)
-    return _PoseLayout(
-        size=len(template),
-        fixed=fixed_at,
-        template=np.frombuffer(bytes(template), np.uint8)[fixed_at],
-        integers=np.dtype({**integers, "itemsize": len(template)}),
-        limits=limits,
-        floats=np.array(floats),
-    )
-
-
-def _integer_format(first: int) -> int | None:
-    """``_pose_layout``'s name for the integer format whose first byte is ``first``; None for a format
-    ``encode`` never writes for a robot id or a tick."""
-    if first < 0x80:
-        return 0
-    return first if first in _UINT_WIDTH else None
-
-
-def _layout_of(payload: bytes) -> _PoseLayout | None:
-    """The layout the format bytes of ``payload`` point to, if its length is that layout's (whether its
-    other bytes fit too is for the caller to check); None if it has no such layout."""
-    head = len(_POSE_HEAD)
-    if len(payload) <= head + 16:
-        return None
-    rid_format = _integer_format(payload[head])
-    if rid_format is None:
-        return None
-    tick_format = _integer_format(payload[head + 1 + _UINT_WIDTH.get(rid_format, 0) + 5])
-    if tick_format is None:
-        return None
-    layout = _pose_layout(rid_format, tick_format)
-    return layout if layout.size == len(payload) else None
-
-
-def pose_rows(payloads: Sequence[bytes], n_robots: int, robot_ids: Sequence[int]) -> PoseRows:
-    """``pose_fields(payloads[r], n_robots, robot_ids[r])`` for a batch of poses at once, for those
-    written as ``encode`` writes them (the form every robot hears N - 1 times a tick): their bytes are
-    read in place by numpy, one pass per length, instead of one msgpack decode each.
-
-    A row is read only if ``pose_fields`` reads it, and then with its very values; a row not read may
-    still be a pose ``pose_fields`` reads (written another way): ask it, or ``decode``, about those.
-    """
-    count = len(payloads)
-    rows = PoseRows(
-        np.zeros(count, bool),
-        np.zeros(count, np.int64),
-        np.zeros(count),
-        np.zeros((count, 2)),
-        np.zeros(count),
-    )
-    if len({len(payload) for payload in payloads}) == 1:  # the usual case: one layout for all
-        groups = [list(range(count))] if count else []
-    else:
-        by_length: dict[int, list[int]] = {}
-        for row, payload in enumerate(payloads):
-            by_length.setdefault(len(payload), []).append(row)
-        groups = list(by_length.values())
-    expected = np.asarray(robot_ids, dtype=np.int64)
-    for members in groups:
-        # The first row's format bytes give the layout; a row of another layout fails its fixed bytes.
-        layout = _layout_of(payloads[members[0]])
-        if layout is not None:
-            _read_layout(
-                layout, [payloads[row] for row in members], n_robots, expected[members], members, rows
-            )
-    return rows
-
-
-def _read_layout(
-    layout: _PoseLayout,
-    payloads: list[bytes],
-    n_robots: int,
-    expected: np.ndarray,
-    members: list[int],
-    rows: PoseRows,
-) -> None:
-    """Read the ``payloads`` of one layout into ``rows`` at ``members``: those whose fixed bytes are the
-    layout's and whose values pass ``pose_fields``' checks (robot id ``expected``)."""
-    joined = b"".join(payloads)
-    raw = np.frombuffer(joined, np.uint8).reshape(len(payloads), layout.size)
-    integers = np.frombuffer(joined, layout.integers)
-    # Read as int64, a uint 64 of 2**63 or more turns negative: refused by the lower bound.
-    rid, tick = integers["robot_id"].astype(np.int64), integers["tick"].astype(np.int64)
-    floats = raw.take(layout.floats, axis=1).view(">f8").astype(np.float64)  # t, x, y, stamp
-    rid_limit, tick_limit = layout.limits
-    ok = (raw.take(layout.fixed, axis=1) == layout.template).all(axis=1) & np.isfinite(floats).all(axis=1)
-    ok &= (rid == expected) & (rid >= 0) & (rid <= min(n_robots, rid_limit) - 1)
-    ok &= (tick >= 0) & (tick <= tick_limit - 1)
-    at = np.asarray(members)[ok]
-    rows.read[at] = True
-    rows.tick[at] = tick[ok]
-    rows.t[at], rows.position[at], rows.stamp[at] = floats[ok, 0], floats[ok, 1:3], floats[ok, 3]
 
 
 def _check_version(data: Mapping[str, Any]) -> None:

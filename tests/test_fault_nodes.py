@@ -13,7 +13,6 @@ import msgpack
 import numpy as np
 import pytest
 
-import nsb_swarm.agent.node as node_module
 from nsb_swarm.agent.node import (
     AgentOptions,
     Alterations,
@@ -147,14 +146,6 @@ class Harness:
         return result
 
 
-@pytest.fixture(params=["one by one", "at once"])
-def pose_intake(request, monkeypatch):
-    """Robots take in their neighbours' poses one by one (what four robots do), or every run of two
-    poses or more at once (what robots of a big swarm do, ``POSE_BATCH``)."""
-    if request.param == "at once":
-        monkeypatch.setattr(node_module, "POSE_BATCH", 2)
-
-
 def recomputed(scenario, positions: np.ndarray) -> np.ndarray:
     """Every robot's command from ``positions`` (N, 2), as a robot process computes it with no fault."""
     return per_robot_output(scenario, positions).u
@@ -277,7 +268,6 @@ def test_a_node_with_message_faults_needs_a_faulty_transport():
 # --- lockstep under message faults -------------------------------------------------------------------
 
 
-@pytest.mark.usefixtures("pose_intake")
 async def test_lost_states_poses_and_commands_are_recovered_and_the_run_is_unchanged():
     sc = scenario()
     events = [
@@ -314,7 +304,6 @@ async def test_a_robot_the_world_asks_again_retries_at_once_and_misses_nothing()
     assert np.array_equal(result.run.positions, simulate(sc).positions)
 
 
-@pytest.mark.usefixtures("pose_intake")
 @pytest.mark.parametrize(
     "spec",
     [
@@ -333,7 +322,6 @@ async def test_retimed_and_copied_messages_leave_the_lockstep_run_unchanged(spec
     assert sum(c[f"fault.0-{kind}.pose.{counter}"] for c in result.robot_counters.values()) > 0
 
 
-@pytest.mark.usefixtures("pose_intake")
 async def test_truncated_payloads_are_counted_invalid_one_for_one():
     sc = scenario(horizon=3.0)
     events = [
@@ -391,7 +379,6 @@ WRITERS = pytest.mark.parametrize("writer", [encode, written_with_integers], ids
 
 
 @WRITERS
-@pytest.mark.usefixtures("pose_intake")
 async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_nobody(writer):
     sc = scenario(horizon=2.0)
     # A flipped byte in the tick that still decodes: from the far future, on the clock of tick 10.
@@ -454,7 +441,6 @@ async def test_a_control_law_answer_that_is_no_valid_command_costs_a_retry_not_t
 
 
 @WRITERS
-@pytest.mark.usefixtures("pose_intake")
 async def test_a_pose_or_command_beyond_any_arena_is_refused_and_harms_nobody(writer):
     """Damage that still decodes as a huge but finite number: robots acting on it would overflow."""
     sc = scenario(horizon=2.0)

@@ -32,7 +32,6 @@ from nsb_swarm.protocol.messages import (
     encode_scenario,
     encode_sensed_states,
     pose_fields,
-    pose_rows,
 )
 from nsb_swarm.protocol.stats import StreamStats
 
@@ -615,66 +614,3 @@ def test_the_short_pose_path_takes_well_formed_poses():
     pose = Pose(robot_id=2, tick=7, t=0.7, position=np.array([1.5, -0.0]), stamp=1.7e9)
     assert pose_fields(encode(pose), 3, 2) == (7, 0.7, 1.5, -0.0, 1.7e9)
     assert pose_fields(b"\xc1", 3, 2) is None  # not msgpack: the full path says so
-
-
-# --- poses read a batch at once ---------------------------------------------------------------------------
-
-_FORMAT_EDGES = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1, 2**63, 2**64 - 1]
-"""Integers at the edges of msgpack's formats (fixint, uint 8, 16, 32, 64) and of the protocol's range."""
-
-
-@st.composite
-def _pose_payloads(draw) -> tuple[bytes, int]:
-    """A pose payload and the robot id of its key: mostly laid out as ``encode`` lays a pose out (ids
-    and ticks at every format's edges, any float, non-finite ones too), often with a byte or two
-    changed; else any map ``_pose_maps`` draws."""
-    if draw(st.integers(0, 3)) == 0:
-        data = draw(_pose_maps())
-        rid = data.get("robot_id")
-        return msgpack.packb(data, use_bin_type=True), rid if type(rid) is int and rid < 2**63 else -1
-    rid, tick = draw(st.sampled_from(_FORMAT_EDGES)), draw(st.sampled_from(_FORMAT_EDGES))
-    t, x, y, stamp = (draw(st.floats()) for _ in range(4))
-    data = {"v": PROTOCOL_VERSION, "type": "pose", "robot_id": rid, "tick": tick, "t": t}
-    payload = bytearray(msgpack.packb(data | {"position": [x, y], "stamp": stamp}, use_bin_type=True))
-    for _ in range(draw(st.sampled_from([0, 0, 1, 2]))):
-        payload[draw(st.integers(0, len(payload) - 1))] = draw(st.integers(0, 255))
-    key_id = draw(st.sampled_from([rid if rid < 2**63 else -1] * 3 + [-1, 0, 1]))
-    return bytes(payload), key_id
-
-
-def _bits(values) -> tuple:
-    """Values with each float as its IEEE bits: equal exactly when bit for bit."""
-    return tuple(struct.pack(">d", v) if isinstance(v, float) else v for v in values)
-
-
-def _row(rows, r: int) -> tuple:
-    tick, t, stamp = int(rows.tick[r]), float(rows.t[r]), float(rows.stamp[r])
-    return tick, t, float(rows.position[r, 0]), float(rows.position[r, 1]), stamp
-
-
-@settings(max_examples=400)
-@given(batch=st.lists(_pose_payloads(), max_size=6), n_robots=st.sampled_from([1, 2, 128, 300, 2**63, 2**63]))
-def test_a_batch_of_poses_is_read_only_where_the_short_path_reads_them_and_as_it_does(batch, n_robots):
-    """``pose_rows`` reads a pose only if ``pose_fields`` reads it (so ``decode`` accepts it), and then
-    its very values, bit for bit: a changed byte in the fixed part, an integer in a format it does not
-    know, a non-finite number, a wrong robot id or length, any other map leaves the row to them."""
-    rows = pose_rows([payload for payload, _ in batch], n_robots, [key_id for _, key_id in batch])
-    for r, (payload, key_id) in enumerate(batch):
-        if rows.read[r]:
-            fields = pose_fields(payload, n_robots, key_id)
-            assert fields is not None and _bits(_row(rows, r)) == _bits(fields)
-
-
-@pytest.mark.parametrize("tick", _FORMAT_EDGES[:11])
-def test_a_batch_reads_every_pose_as_encode_writes_it(tick):
-    """Every pose as ``encode`` writes it is read in a batch, whatever the formats of its robot id and
-    tick (0..127 and 128..299 write the id differently: two layouts in one batch)."""
-    n = 300
-    poses = [
-        Pose(robot_id=j, tick=tick, t=-0.0 if j % 2 else 1e9, position=[j / 7, -j], stamp=5e-324)
-        for j in range(n)
-    ]
-    rows = pose_rows([encode(pose) for pose in poses], n, list(range(n)))
-    assert rows.read.all()
-    for j, pose in enumerate(poses):
-        assert _bits(_row(rows, j)) == _bits((tick, pose.t, *pose.position.tolist(), pose.stamp))
