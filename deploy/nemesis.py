@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from nsb_swarm.deploy.schedule import FaultEvent, first_overlap
+from nsb_swarm.protocol.faults import first_tick
 
 RUNNER_FAULTS = ("crash", "pause", "leave", "restart", "world_crash", "net_drop")
 """The faults the runner applies; the processes apply every other one themselves."""
@@ -84,11 +85,6 @@ class Action:
     index: int
 
 
-def due_tick(t: float, dt: float) -> int:
-    """The first tick whose simulated time k dt is at or after ``t`` (s); float noise is forgiven."""
-    return max(0, math.ceil(t / dt - 1e-9))
-
-
 def plan(events: Sequence[FaultEvent], dt: float) -> list[Action]:
     """The runner's actions for a resolved schedule, in the order they fall due.
 
@@ -104,9 +100,9 @@ def plan(events: Sequence[FaultEvent], dt: float) -> list[Action]:
         if event.fault not in RUNNER_FAULTS:
             continue
         begin, end = _VERBS[event.fault]
-        actions.append(Action(due_tick(event.start_s, dt), event.start_s, begin, event, index))
+        actions.append(Action(first_tick(event.start_s, dt), event.start_s, begin, event, index))
         if end is not None:
-            ends = None if event.end_s is None else due_tick(event.end_s, dt)
+            ends = None if event.end_s is None else first_tick(event.end_s, dt)
             actions.append(Action(ends, event.end_s, end, event, index))
     clash = first_overlap(events)
     if clash is not None:

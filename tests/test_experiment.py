@@ -41,7 +41,6 @@ from nsb_swarm.deploy.nemesis import (
     TERM,
     Nemesis,
     TickReading,
-    due_tick,
     local_ports,
     plan,
     read_tick_file,
@@ -57,7 +56,7 @@ from nsb_swarm.deploy.schedule import (
     load_experiment,
     parse_experiment,
 )
-from nsb_swarm.protocol.faults import DropSpec
+from nsb_swarm.protocol.faults import DropSpec, first_tick
 from nsb_swarm.world.scenario import load_case
 
 DT = 0.1
@@ -70,10 +69,10 @@ def event(fault: str, start: float, end: float | None = None, robots=(1,), param
 # --- the plan ----------------------------------------------------------------------------------------
 
 
-def test_due_tick_is_the_first_tick_at_or_after_the_time():
-    assert due_tick(2.0, DT) == 20  # 2.0 / 0.1 is 20.000000000000004 in floating point
-    assert due_tick(2.05, DT) == 21
-    assert due_tick(0.0, DT) == 0
+def test_an_action_is_due_at_the_first_tick_at_or_after_its_time():
+    assert first_tick(2.0, DT) == 20  # 2.0 / 0.1 is 20.000000000000004 in floating point
+    assert first_tick(2.05, DT) == 21
+    assert first_tick(0.0, DT) == 0
 
 
 def test_every_runner_fault_becomes_its_actions_and_process_faults_only():
