@@ -281,7 +281,10 @@ def run_world(
             try:
                 result = await node.run()
             except JoinTimeoutError as error:
-                print(f"world: {error}", file=sys.stderr)
+                hint = (
+                    f"; nothing could reach this world: {_listening(config)}" if _unreachable(config) else ""
+                )
+                print(f"world: {error}{hint}", file=sys.stderr)
                 return EXIT_JOIN_TIMEOUT
         from nsb_swarm.world.metrics import fell_behind, staleness, world_behind
 
@@ -357,6 +360,7 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
         "ticks_per_s": result.ticks_per_s,
         "deadline_misses": misses,
         "deadline_miss_ticks": miss_ticks,
+        "deadline_misses_by_robot": _misses_by_robot(result.run),
         "staleness": ages,
         "membership": result.membership,
         "faults": result.faults,
@@ -379,9 +383,11 @@ def world_summary(result) -> str:
     live robot, and why it ended."""
     empty = int((result.run.extras["live"].sum(axis=1) == 0).sum()) if result.run.steps else 0
     unmanned = f", {empty} of {result.run.steps} ticks with no live robot" if empty else ""
+    by_robot = sorted(_misses_by_robot(result.run).items(), key=lambda item: -item[1])
+    named = ", ".join(f"robot {i}: {n}" for i, n in by_robot[:5]) + (", ..." if len(by_robot) > 5 else "")
     return (
         f"  world: {result.ticks_per_s:.1f} ticks/s, {_deadline_misses(result.run)[0]} deadline misses"
-        f"{unmanned}, ended: {result.stop_reason}"
+        f"{f' ({named})' if by_robot else ''}{unmanned}, ended: {result.stop_reason}"
     )
 
 
@@ -444,16 +450,41 @@ def _deadline_misses(run) -> tuple[int, int]:
     return int(missed.sum()), int(missed.any(axis=1).sum())
 
 
+def _endpoints(config, which: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints of a session of ``config``, for its own mode."""
+    endpoints = json.loads(config.get_json(f"{which}/endpoints"))
+    if isinstance(endpoints, dict):  # Zenoh's per-mode form
+        endpoints = endpoints.get(json.loads(config.get_json("mode")), [])
+    return list(endpoints)
+
+
+def _misses_by_robot(run) -> dict[str, int]:
+    """Robot id -> the ticks whose command from it missed the world's deadline, for those with any."""
+    if not run.steps:
+        return {}
+    counts = run.extras["deadline_miss"].sum(axis=0).tolist()
+    return {str(i): n for i, n in enumerate(counts) if n}
+
+
 def _listening(config) -> str:
     """Where a session of ``config`` listens, as its configuration says."""
     from nsb_swarm.protocol.config import endpoint_port
 
-    endpoints = json.loads(config.get_json("listen/endpoints"))
-    endpoints = endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints
+    endpoints = _endpoints(config, "listen")
     text = f"listening on {', '.join(endpoints) or 'nothing'}"
     if any(endpoint_port(e) == 0 for e in endpoints):
         text += " (port 0: the system picks one, which nobody is told; give --listen tcp/HOST:PORT)"
     return text
+
+
+def _unreachable(config) -> bool:
+    """Whether no other session can find one of ``config``: it connects to nothing, scouts nobody by
+    multicast, and listens on no port anybody could be told (only port 0, or nothing)."""
+    from nsb_swarm.protocol.config import endpoint_port
+
+    if _endpoints(config, "connect") or json.loads(config.get_json("scouting/multicast/enabled")):
+        return False
+    return all(endpoint_port(e) == 0 for e in _endpoints(config, "listen"))
 
 
 def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:

@@ -195,3 +195,23 @@ def test_the_world_summary_says_how_many_ticks_had_no_live_robot():
     )
     run.extras["live"][:] = True
     assert "no live robot" not in world_summary(result)
+    run.extras["deadline_miss"][[2, 5, 6], 1] = True
+    run.extras["deadline_miss"][5, 0] = True
+    assert world_summary(result) == (
+        "  world: 12.0 ticks/s, 4 deadline misses (robot 1: 3, robot 0: 1), ended: horizon reached"
+    )
+
+
+@pytest.mark.timeout(60)
+def test_a_world_nobody_could_reach_says_so_when_its_swarm_does_not_join():
+    """A world started by hand without --listen listens on a port the system picks and tells nobody:
+    its join timeout says why no robot came; one on a port given says nothing more."""
+    run = ["world", *SMALL, "--run", "alone", "--join-timeout", "1"]
+    alone = _nsb(*run)
+    assert alone.returncode == 3 and "did not join within 1.0 s: ids 0, 1, 2" in alone.stderr, alone.stderr
+    assert "nothing could reach this world: listening on tcp/127.0.0.1:0 (port 0" in alone.stderr
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    reachable = _nsb(*run, "--listen", f"tcp/127.0.0.1:{port}")
+    assert reachable.returncode == 3 and "nothing could reach" not in reachable.stderr, reachable.stderr

@@ -979,3 +979,18 @@ async def test_a_lockstep_world_warns_once_about_a_robot_on_the_realtime_clock(c
     with caplog.at_level("WARNING", logger="nsb_swarm.world"):
         await Harness(sc).play()
     assert not [r for r in caplog.records if "not whole ticks" in r.getMessage()]
+
+
+async def test_a_missed_deadline_is_counted_and_named_per_robot(caplog):
+    """Robot 2's commands are all lost for a few ticks: it holds still at each, and the world's log
+    names it (a miss said only '1 deadline misses', which told the writer of a robot nothing)."""
+    sc = scenario(horizon=2.0)
+    events = [event("drop", 1.0, 1.3, [2], DropSpec(p=1.0, streams=["command"], direction="out"))]
+    harness = Harness(sc, events)
+    options = WorldOptions(**{**WORLD.__dict__, "command_deadline_s": 0.3})
+    with caplog.at_level("WARNING", logger="nsb_swarm.world"):
+        result = await harness.play(harness.world(options))
+    missed = result.run.extras["deadline_miss"]
+    assert np.flatnonzero(missed.any(axis=0)).tolist() == [2] and missed.sum() >= 1
+    named = [r.getMessage() for r in caplog.records if "by the deadline" in r.getMessage()]
+    assert len(named) == int(missed.any(axis=1).sum()) and all("robot(s) [2]" in m for m in named), named

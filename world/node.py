@@ -83,6 +83,11 @@ mean "lost" more often than "slow"; a slow swarm gets two re-sends more per late
 """
 
 
+LOGGED_MISS_TICKS = 10
+"""The world names the robots that missed a tick's deadline for this many ticks with misses; every miss
+is counted (``world.json``: ``deadline_misses_by_robot``) and recorded (``deadline_miss``)."""
+
+
 class JoinTimeoutError(TimeoutError):
     """Not every expected robot joined in time; ``missing`` lists their ids."""
 
@@ -266,6 +271,7 @@ class WorldNode:
         self.tick = 0
         self.resumed_from: int | None = None
         self.misses = 0
+        self.miss_ticks = 0
         self.lag = 0
         self.usual_tick = UsualTick()
         self.status = StatusLine(refresh_s=0.5)
@@ -387,8 +393,9 @@ class WorldNode:
             return
         self.other_clock.add(command.robot_id)
         text = (
-            f"robot {command.robot_id} gives its data's age as {command.max_age:g}, not whole ticks: it "
-            "runs --clock realtime, and this lockstep run will not equal the reference"
+            f"robot {command.robot_id} gives its data's age as {command.max_age:g}, not whole ticks as a "
+            "lockstep robot does: if it runs --clock realtime (ages in seconds), this lockstep run will "
+            "not equal the reference"
         )
         _LOG.warning(text)
         self._log(text, level="warning")
@@ -614,7 +621,7 @@ class WorldNode:
                 monitor[name][i] = getattr(c, name)
             monitor["sigma_o"][i] = np.nan if c.sigma_o is None else c.sigma_o
         live = self.members.live.copy()
-        self.misses += int((live & ~applied).sum())
+        self._count_misses(np.flatnonzero(live & ~applied))
         if zero_order_hold:  # realtime: how far behind the clock, for the progress line
             self.lag = int(np.nanmax(command_age)) if applied.any() else 0
         extras = {
@@ -628,6 +635,19 @@ class WorldNode:
         self.builder.add_step(u, active, monitor, extras)
         self._record(positions_before, u, active, monitor, live, extras)
         self.tick += 1
+
+    def _count_misses(self, robots: np.ndarray) -> None:
+        """Count the live ``robots`` whose command for this tick did not come, and name them in the log
+        for the first ``LOGGED_MISS_TICKS`` ticks that had any."""
+        if not robots.size:
+            return
+        self.misses += int(robots.size)
+        self.miss_ticks += 1
+        if self.miss_ticks <= LOGGED_MISS_TICKS:
+            more = "; further misses are counted, not logged" if self.miss_ticks == LOGGED_MISS_TICKS else ""
+            text = f"tick {self.tick}: no command from robot(s) {robots.tolist()} by the deadline: held still"
+            _LOG.warning(text + more)
+            self._log(text + more, level="warning")
 
     def _record(self, positions, u, active, monitor, live, extras) -> None:
         """Hold the step for every sink (``_write_records`` writes it); the obstacle set only when
