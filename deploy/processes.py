@@ -267,7 +267,7 @@ def run_world(
                 sinks = _sinks(stack, scenario, out_dir, live_port, keep_crashed=resume)
             except OSError as error:  # --out names a file, a directory it cannot write, a port taken
                 print(f"world: {error}", file=sys.stderr)
-                return EXIT_ERROR
+                return EXIT_BAD_INPUT  # as for a Zenoh endpoint taken: a flag that cannot be used
             transport = stack.enter_context(_open_transport(config, options.mode, None, seed))
             node = WorldNode(transport, keys, scenario, options, sinks, faults, listeners)
             if recording is not None:

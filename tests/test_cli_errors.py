@@ -91,7 +91,7 @@ def test_a_world_whose_live_view_port_is_taken_says_so_and_the_launch_fails_clea
         result = _nsb("launch", *SMALL, "--out", str(tmp_path / "run"), "--live", str(port))
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert f"world: cannot serve the live view on 127.0.0.1:{port}" in result.stderr
-    assert "nsb-swarm launch: world exited with code 1 before listening" in result.stderr
+    assert "nsb-swarm launch: world exited with code 2 before listening" in result.stderr
 
 
 def test_a_world_that_fails_before_its_swarm_joins_leaves_an_earlier_run_as_it_was(tmp_path):
@@ -105,8 +105,10 @@ def test_a_world_that_fails_before_its_swarm_joins_leaves_an_earlier_run_as_it_w
         port = taken.getsockname()[1]
         world = ["world", *SMALL, "--run", "earlier", "--out", str(out), "--join-timeout", "0.5"]
         _refused(_nsb(*world, "--listen", f"tcp/127.0.0.1:{port}"), "Address already in use")
-        live = _nsb(*world, "--listen", "tcp/127.0.0.1:0", "--live", str(port))
-        assert live.returncode == 1 and "cannot serve the live view" in live.stderr, live.stderr
+        # Both ports taken are flags that cannot be used: exit 2 (the live view's was 1).
+        _refused(
+            _nsb(*world, "--listen", "tcp/127.0.0.1:0", "--live", str(port)), "cannot serve the live view"
+        )
     late = _nsb(*world, "--listen", "tcp/127.0.0.1:0")
     assert late.returncode == 3 and "did not join within 0.5 s" in late.stderr, late.stderr
     assert (out / "run.mcap").read_bytes() == b"an earlier run"
