@@ -253,17 +253,19 @@ def zenoh_reason(error: Exception) -> str:
     quoted string."""
     text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(error))
     if message := re.search(
-        r'msg: "(.*?)"(?:, location: Some\(Location \{ line: (\d+), column: (\d+))?', text
+        r'msg: "((?:[^"\\]|\\.)*)"(?:, location: Some\(Location \{ line: (\d+), column: (\d+))?', text
     ):
-        text = message.group(1).encode().decode("unicode_escape")
+        text = message.group(1).replace('\\"', '"').replace("\\n", "\n")
         if message.group(2):
             text += f" (line {message.group(2)}, column {message.group(3)})"
     elif quoted := re.fullmatch(r'Str\("(.*)"\)', text):
         text = quoted.group(1)
-    if "expected array, boolean, null, number, object, or string" in text:
+    if expected := re.search(r"= (expected [^\n(]*)", text):
         where = re.search(r"--> (\d+):(\d+)", text)
         at = f" at line {where.group(1)}, column {where.group(2)}" if where else ""
-        return f'not a JSON5 value{at} (strings need quotes, e.g. "peer")'
+        if "expected array, boolean, null, number, object, or string" in text:
+            return f'not a JSON5 value{at} (strings need quotes, e.g. "peer")'
+        return f"not valid JSON5{at}: {expected.group(1).strip()}"
     return " ".join(text.split())
 
 

@@ -48,6 +48,11 @@ def _refused(result: subprocess.CompletedProcess, says: str) -> None:
         (["world", *SMALL, "--run", "r", "--connect", "foo"], "connect endpoint: Endpoints must be of the"),
         (["world", *SMALL, "--run", "r", "--cfg", "a/b:1"], "override a/b:1: unknown key"),
         (["world", *SMALL, "--run", "r", "--cfg", "mode:peer"], "not a JSON5 value at line 1, column 1"),
+        # An unclosed array: Zenoh's message quotes the value; it once ended in a codec error.
+        (
+            ["world", *SMALL, "--run", "r", "--cfg", 'connect/endpoints:["tcp/a:1"'],
+            "not valid JSON5 at line 1",
+        ),
         (["agent", "--id", "0", "--run", "r", "--config", "no.json5"], "config file no.json5: No such file"),
         (["router", "--listen", "tcp/127.0.0.1:notaport"], "endpoint tcp/127.0.0.1:notaport: expected"),
         (["agent", "--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1"], "expected tcp/HOST:PORT"),
