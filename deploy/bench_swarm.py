@@ -554,12 +554,23 @@ def bench_lockstep(
 
 def run(args) -> int:
     """The ``bench swarm`` command: print a table and write JSON."""
+    from nsb_swarm.world.metrics import json_safe
+
+    too_short = [n for n in args.robots if (args.ticks or max(60, int(6000 / n))) <= args.warmup + 1]
+    if too_short:
+        print(
+            f"nsb-swarm bench swarm: --ticks must be more than --warmup + 1 ({args.warmup + 1}): the rate "
+            "is measured after the warm-up",
+            file=sys.stderr,
+        )
+        return 2
     results: dict[str, Any] = {"machine": describe_machine(), "sizes": {}}
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     for n in args.robots:
         ticks = args.ticks or max(60, int(6000 / n))
         results["sizes"][str(n)] = _measure_size(n, ticks, args)
-        Path(args.out).write_text(json.dumps(results, indent=2))  # after every size: nothing is lost
+        # After every size, so nothing is lost; a figure that could not be measured is null (strict JSON).
+        Path(args.out).write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
     print(f"wrote {args.out}")
     return 0
 
@@ -740,10 +751,12 @@ def add_arguments(parser) -> None:
         metavar="N",
         help=f"swarm sizes to measure (default: {' '.join(map(str, DEFAULT_SIZES))})",
     )
-    parser.add_argument("--ticks", type=int, metavar="K", help="ticks per run (default: max(60, 6000 / N))")
+    parser.add_argument(
+        "--ticks", type=counting_from(1), metavar="K", help="ticks per run (default: max(60, 6000 / N))"
+    )
     parser.add_argument(
         "--warmup",
-        type=int,
+        type=counting_from(0),
         default=10,
         metavar="W",
         help="ticks excluded from the rate (start-up, mesh forming; default 10)",

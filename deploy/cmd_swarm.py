@@ -203,7 +203,7 @@ def add_live_argument(parser: argparse.ArgumentParser, what: str = "the running 
     """``--live [PORT]``: serve ``what`` to Foxglove over WebSocket on 127.0.0.1 (default port 8765)."""
     parser.add_argument(
         "--live",
-        type=counting_from(1),
+        type=counting_from(1, 65535),
         nargs="?",
         const=8765,
         metavar="PORT",

@@ -97,8 +97,9 @@ def positive_float(text: str) -> float:
     return value
 
 
-def counting_from(low: int):
-    """An argparse type: an integer of at least ``low``, else a usage error naming it."""
+def counting_from(low: int, high: int | None = None):
+    """An argparse type: an integer of at least ``low`` (and at most ``high``), else a usage error
+    naming it."""
 
     def parse(text: str) -> int:
         try:
@@ -107,9 +108,11 @@ def counting_from(low: int):
             raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high}, got {value}")
         return value
 
-    parse.__name__ = f"integer >= {low}"
+    parse.__name__ = f"integer >= {low}" if high is None else f"integer in {low}..{high}"
     return parse
 
 

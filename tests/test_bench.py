@@ -38,12 +38,16 @@ def test_bench_controller_writes_its_figures(tmp_path):
     assert all(r["identical"] for r in data["results"])
 
 
+def _not_json(constant: str):
+    raise ValueError(f"{constant} is not JSON")
+
+
 @pytest.mark.network
 @pytest.mark.timeout(180)
 def test_bench_swarm_writes_its_figures(tmp_path):
     out = tmp_path / "swarm.json"
     _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--rounds", "2", "--out", str(out))
-    row = json.loads(out.read_text())["sizes"]["3"]
+    row = json.loads(out.read_text(), parse_constant=_not_json)["sizes"]["3"]  # strict JSON: no NaN
     assert [len(row[run]) for run in ("raw", "swarm", "compact")] == [3, 2, 2]  # baseline around each round
     for run in (*row["raw"], *row["swarm"], *row["compact"]):
         assert run["ticks_per_s"] > 0
