@@ -240,3 +240,20 @@ def test_close_is_idempotent_and_ends_the_connections() -> None:
         assert hung_up(connection)
     finally:
         connection.close()
+
+
+def test_a_client_that_subscribes_late_still_gets_the_obstacle_set(live: LiveView) -> None:
+    """The obstacle set is published when it changes; a second client subscribing later, while the first
+    still watches, gets it too (it got nothing, the other topics at full rate)."""
+    first = FoxgloveClient(live.port)
+    first.subscribe([first.advertised({TOPIC_OBSTACLES})[TOPIC_OBSTACLES]])
+    _, _, sent = publish_until_received(lambda k: live.write_tick(**tick(k)), first)
+    second = FoxgloveClient(live.port)
+    try:
+        second.subscribe([second.advertised({TOPIC_OBSTACLES})[TOPIC_OBSTACLES]])
+        _, _, late = publish_until_received(lambda k: live.write_tick(**tick(100 + k)), second)
+    finally:
+        second.close()
+        first.close()
+    assert json.loads(sent)["x"] == json.loads(late)["x"] == [100.0]
+    assert json.loads(late)["d_o"] == [15.0]
