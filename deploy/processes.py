@@ -368,6 +368,7 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
         "resumed_from": result.resumed_from,
         "states_resent": result.states_resent,
         "conflicting_commands": {str(i): n for i, n in result.conflicting_commands.items()},
+        "clock_slipped_s": result.clock_slipped_s,
         "streams": result.stats,
         "robots": {str(i): _whole(counters) for i, counters in sorted(result.robot_counters.items())},
         "stop_reason": result.stop_reason,
@@ -385,9 +386,11 @@ def world_summary(result) -> str:
     unmanned = f", {empty} of {result.run.steps} ticks with no live robot" if empty else ""
     by_robot = sorted(_misses_by_robot(result.run).items(), key=lambda item: -item[1])
     named = ", ".join(f"robot {i}: {n}" for i, n in by_robot[:5]) + (", ..." if len(by_robot) > 5 else "")
+    slipped = result.clock_slipped_s
+    slip = f", its realtime clock {slipped:.1f} s behind (not played)" if slipped else ""
     return (
         f"  world: {result.ticks_per_s:.1f} ticks/s, {_deadline_misses(result.run)[0]} deadline misses"
-        f"{f' ({named})' if by_robot else ''}{unmanned}, ended: {result.stop_reason}"
+        f"{f' ({named})' if by_robot else ''}{unmanned}{slip}, ended: {result.stop_reason}"
     )
 
 

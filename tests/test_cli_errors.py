@@ -199,7 +199,7 @@ def test_the_world_summary_says_how_many_ticks_had_no_live_robot():
     live = np.ones((10, 3), dtype=bool)
     live[4:, :] = False  # every robot gone from tick 4 on
     run = SimpleNamespace(steps=10, extras={"live": live, "deadline_miss": np.zeros((10, 3), dtype=bool)})
-    result = SimpleNamespace(run=run, ticks_per_s=12.0, stop_reason="horizon reached")
+    result = SimpleNamespace(run=run, ticks_per_s=12.0, stop_reason="horizon reached", clock_slipped_s=0.0)
     assert world_summary(result) == (
         "  world: 12.0 ticks/s, 0 deadline misses, 6 of 10 ticks with no live robot, ended: horizon reached"
     )
@@ -209,6 +209,10 @@ def test_the_world_summary_says_how_many_ticks_had_no_live_robot():
     run.extras["deadline_miss"][5, 0] = True
     assert world_summary(result) == (
         "  world: 12.0 ticks/s, 4 deadline misses (robot 1: 3, robot 0: 1), ended: horizon reached"
+    )
+    result.clock_slipped_s = 3.04
+    assert world_summary(result).endswith(
+        ", its realtime clock 3.0 s behind (not played), ended: horizon reached"
     )
 
 

@@ -994,3 +994,28 @@ async def test_a_missed_deadline_is_counted_and_named_per_robot(caplog):
     assert np.flatnonzero(missed.any(axis=0)).tolist() == [2] and missed.sum() >= 1
     named = [r.getMessage() for r in caplog.records if "by the deadline" in r.getMessage()]
     assert len(named) == int(missed.any(axis=1).sum()) and all("robot(s) [2]" in m for m in named), named
+
+
+async def test_a_realtime_world_that_stalls_keeps_its_pace_after_instead_of_a_burst(caplog):
+    """A realtime world stopped for a while (SIGSTOP, a starved process; here a listener that blocks the
+    loop for 0.6 s at tick 8) used to play every tick it had lost back to back on the commands held
+    since: 3 s of simulated time in 73 ms after a 3 s stop. It now goes on at its pace, says so, and
+    counts the time it did not play."""
+    import time as clock
+
+    sc = scenario(horizon=3.0)
+    harness = Harness(sc, mode="realtime")
+
+    def stall(tick: int, t: float) -> None:
+        if tick == 8:
+            clock.sleep(0.6)
+
+    options = WorldOptions(**{**WORLD.__dict__, "mode": "realtime", "realtime_factor": 1.0})
+    with caplog.at_level("WARNING", logger="nsb_swarm.world"):
+        result = await harness.play(harness.world(options, tick_listeners=[stall]))
+    gaps = np.diff(result.tick_wall_s)
+    assert result.run.steps == sc.steps
+    assert 0.4 < result.clock_slipped_s < 0.8, result.clock_slipped_s
+    assert np.all(gaps[9:] > 0.5 * sc.dt), gaps  # no burst after the stall: every tick its period
+    said = [r.getMessage() for r in caplog.records if "realtime clock was" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith("tick "), said

@@ -323,6 +323,7 @@ def world_behind(tick_wall_s: Sequence[float], asked_per_s: float) -> str | None
         return None
     return (
         f"the world fell behind its own clock: it played {played:.1f} ticks/s of the {asked_per_s:.1f} "
-        f"asked, so simulated time ran at {played / asked_per_s:.2f} of the speed asked; run fewer robots "
-        f"per core or a lower --realtime-factor"
+        f"asked (from its second tick on: the first waits for the swarm), so simulated time ran at "
+        f"{played / asked_per_s:.2f} of the speed asked; run fewer robots per core or a lower "
+        "--realtime-factor"
     )

@@ -188,7 +188,8 @@ class WorldResult:
     ``wall_s``, ``ticks_per_s``, ``tick_wall_s`` and the counters are this process's own (``tick_wall_s``
     counts from ``clock_origin_s``, the host's ``time.monotonic()`` once the swarm had joined); ``run``,
     ``membership`` and ``faults`` include what a crashed predecessor recorded (``resumed_from`` is the
-    tick this world started at, None when it started the run).
+    tick this world started at, None when it started the run). ``clock_slipped_s``: realtime, the time
+    its clock fell more than a tick behind its schedule (stopped, starved) and went on without playing.
     """
 
     run: Run
@@ -206,6 +207,7 @@ class WorldResult:
     resumed_from: int | None
     states_resent: int
     conflicting_commands: dict[int, int]
+    clock_slipped_s: float = 0.0
 
 
 class WorldNode:
@@ -272,6 +274,8 @@ class WorldNode:
         self.resumed_from: int | None = None
         self.misses = 0
         self.miss_ticks = 0
+        self.clock_slips = 0
+        self.clock_slipped_s = 0.0
         self.lag = 0
         self.usual_tick = UsualTick()
         self.status = StatusLine(refresh_s=0.5)
@@ -353,6 +357,7 @@ class WorldNode:
             resumed_from=self.resumed_from,
             states_resent=self.states_resent,
             conflicting_commands=dict(sorted(self.conflicting_commands.items())),
+            clock_slipped_s=self.clock_slipped_s,
         )
 
     # --- membership and commands -----------------------------------------------------------------------
@@ -636,6 +641,19 @@ class WorldNode:
         self._record(positions_before, u, active, monitor, live, extras)
         self.tick += 1
 
+    def _slip(self, late_s: float) -> None:
+        """The realtime clock is ``late_s`` seconds behind its schedule: say so (for the first
+        ``LOGGED_MISS_TICKS`` times) and count it in ``clock_slipped_s``."""
+        self.clock_slipped_s += late_s
+        self.clock_slips += 1
+        if self.clock_slips <= LOGGED_MISS_TICKS:
+            text = (
+                f"tick {self.tick}: the realtime clock was {late_s:.2f} s behind (the world stopped or "
+                "starved): it goes on at its pace from here, the lost time not played"
+            )
+            _LOG.warning(text)
+            self._log(text, level="warning")
+
     def _count_misses(self, robots: np.ndarray) -> None:
         """Count the live ``robots`` whose command for this tick did not come, and name them in the log
         for the first ``LOGGED_MISS_TICKS`` ticks that had any."""
@@ -645,7 +663,8 @@ class WorldNode:
         self.miss_ticks += 1
         if self.miss_ticks <= LOGGED_MISS_TICKS:
             more = "; further misses are counted, not logged" if self.miss_ticks == LOGGED_MISS_TICKS else ""
-            text = f"tick {self.tick}: no command from robot(s) {robots.tolist()} by the deadline: held still"
+            when = "yet" if self.options.mode == "realtime" else "by the deadline"
+            text = f"tick {self.tick}: no command {when} from robot(s) {robots.tolist()}: held still"
             _LOG.warning(text + more)
             self._log(text + more, level="warning")
 
@@ -719,6 +738,11 @@ class WorldNode:
             self._announce()
             self._write_records()
             next_tick += period
+            if loop.time() > next_tick + period:
+                # More than a whole tick late (the world was stopped, or starved of processor): keep the
+                # pace from now on rather than play the ticks it lost in a burst on commands held since.
+                self._slip(loop.time() - next_tick)
+                next_tick = loop.time() + period
             # Commands wait in the inbox until the tick is due: the latest of each robot applies. A world
             # behind its clock still takes in what came (and gives the loop a turn) before integrating.
             await self._pump(next_tick - loop.time(), commands=sys.maxsize)
