@@ -556,7 +556,7 @@ def run(args) -> int:
     """The ``bench swarm`` command: print a table and write JSON."""
     from nsb_swarm.world.metrics import json_safe
 
-    too_short = [n for n in args.robots if (args.ticks or max(60, int(6000 / n))) <= args.warmup + 1]
+    too_short = [n for n in args.robots if _ticks(n, args) <= args.warmup + 1]
     if too_short:
         print(
             f"nsb-swarm bench swarm: --ticks must be more than --warmup + 1 ({args.warmup + 1}): the rate "
@@ -567,12 +567,16 @@ def run(args) -> int:
     results: dict[str, Any] = {"machine": describe_machine(), "sizes": {}}
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     for n in args.robots:
-        ticks = args.ticks or max(60, int(6000 / n))
-        results["sizes"][str(n)] = _measure_size(n, ticks, args)
+        results["sizes"][str(n)] = _measure_size(n, _ticks(n, args), args)
         # After every size, so nothing is lost; a figure that could not be measured is null (strict JSON).
         Path(args.out).write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
     print(f"wrote {args.out}")
     return 0
+
+
+def _ticks(n: int, args) -> int:
+    """Ticks per run at N = n: ``--ticks``, else max(60, 6000 / n)."""
+    return args.ticks or max(60, int(6000 / n))
 
 
 SWARM_RUNS = ("swarm", "compact")

@@ -83,9 +83,10 @@ mean "lost" more often than "slow"; a slow swarm gets two re-sends more per late
 """
 
 
-LOGGED_MISS_TICKS = 10
-"""The world names the robots that missed a tick's deadline for this many ticks with misses; every miss
-is counted (``world.json``: ``deadline_misses_by_robot``) and recorded (``deadline_miss``)."""
+LOGGED_AT_MOST = 10
+"""The world names the robots that missed a tick's deadline for this many ticks with misses, and says
+its realtime clock slipped this many times; every miss and slip is counted all the same (``world.json``:
+``deadline_misses_by_robot``, ``clock_slipped_s``) and every miss recorded (``deadline_miss``)."""
 
 
 class JoinTimeoutError(TimeoutError):
@@ -402,8 +403,7 @@ class WorldNode:
             "lockstep robot does: if it runs --clock realtime (ages in seconds), this lockstep run will "
             "not equal the reference"
         )
-        _LOG.warning(text)
-        self._log(text, level="warning")
+        self._warn(text)
 
     def _check_conflict(self, command: Command, payload: bytes) -> None:
         """A second command of a robot for the tick held, with other bytes than the first (a re-sent
@@ -643,30 +643,28 @@ class WorldNode:
 
     def _slip(self, late_s: float) -> None:
         """The realtime clock is ``late_s`` seconds behind its schedule: say so (for the first
-        ``LOGGED_MISS_TICKS`` times) and count it in ``clock_slipped_s``."""
+        ``LOGGED_AT_MOST`` times) and count it in ``clock_slipped_s``."""
         self.clock_slipped_s += late_s
         self.clock_slips += 1
-        if self.clock_slips <= LOGGED_MISS_TICKS:
-            text = (
+        if self.clock_slips <= LOGGED_AT_MOST:
+            self._warn(
                 f"tick {self.tick}: the realtime clock was {late_s:.2f} s behind (the world stopped or "
                 "starved): it goes on at its pace from here, the lost time not played"
             )
-            _LOG.warning(text)
-            self._log(text, level="warning")
 
     def _count_misses(self, robots: np.ndarray) -> None:
         """Count the live ``robots`` whose command for this tick did not come, and name them in the log
-        for the first ``LOGGED_MISS_TICKS`` ticks that had any."""
+        for the first ``LOGGED_AT_MOST`` ticks that had any."""
         if not robots.size:
             return
         self.misses += int(robots.size)
         self.miss_ticks += 1
-        if self.miss_ticks <= LOGGED_MISS_TICKS:
-            more = "; further misses are counted, not logged" if self.miss_ticks == LOGGED_MISS_TICKS else ""
+        if self.miss_ticks <= LOGGED_AT_MOST:
+            more = "; further misses are counted, not logged" if self.miss_ticks == LOGGED_AT_MOST else ""
             when = "yet" if self.options.mode == "realtime" else "by the deadline"
-            text = f"tick {self.tick}: no command {when} from robot(s) {robots.tolist()}: held still"
-            _LOG.warning(text + more)
-            self._log(text + more, level="warning")
+            self._warn(
+                f"tick {self.tick}: no command {when} from robot(s) {robots.tolist()}: held still{more}"
+            )
 
     def _record(self, positions, u, active, monitor, live, extras) -> None:
         """Hold the step for every sink (``_write_records`` writes it); the obstacle set only when
@@ -770,6 +768,11 @@ class WorldNode:
         deadline = min(deadline, loop.time() + TELEMETRY_GRACE_S)
         while reporting - set(self.robot_counters) and loop.time() < deadline:
             await self._pump(deadline - loop.time())
+
+    def _warn(self, text: str) -> None:
+        """Say ``text`` on the process's log (stderr) and in the run's log, as a warning."""
+        _LOG.warning(text)
+        self._log(text, level="warning")
 
     def _log(self, text: str, level: str = "info", name: str = "world") -> None:
         _LOG.info(text)
