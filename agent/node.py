@@ -497,6 +497,7 @@ class RobotNode:
         self.done = -1
         self.epoch += 1
         self.table = NeighbourTable(self.n)
+        self.last_pose = None  # a pose of the old world's ticks must not answer the new world's queries
         self.last_command = None
         self.counts["world_returns"] += 1
 

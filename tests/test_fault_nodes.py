@@ -757,28 +757,39 @@ class CrashableSink:
             self.recorder.log(*args, **kwargs)
 
 
+async def crash_a_world(harness: Harness, path, crash_at: int, record_until: int | None = None) -> None:
+    """Play the harness's robots under a world recording to ``path`` that dies as it announces tick
+    ``crash_at`` (its process killed: tokens gone, nothing more sent or written); its recorder dies
+    earlier, as it announces tick ``record_until``, if given (a file behind the swarm)."""
+    crashed = Crashable(MemoryTransport(harness.bus))
+    transport = crashed
+    if world_events(harness.events):
+        transport = FaultyTransport(crashed, None, np.random.default_rng([harness.seed]))
+    sc = harness.scenario
+    recorder = RunRecorder(path, sc.to_dict(), sc.params.stack, flush_interval_s=0.0)
+    sink = CrashableSink(recorder)
+
+    def crash(tick: int, t: float) -> None:
+        if tick == (crash_at if record_until is None else record_until):
+            sink.dead = True
+        if tick == crash_at and not crashed.dead:
+            crashed.crash()
+            world.request_stop("crashed")
+
+    options = WorldOptions(retransmit_s=0.01, stop_timeout_s=0.1)
+    world = harness.world(options, transport=transport, sinks=(sink,), tick_listeners=(crash,))
+    for i in range(ROBOTS):
+        harness.start_robot(i)
+    await world.run()
+    recorder.close()
+    await asyncio.sleep(0.05)
+
+
 async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchanged(tmp_path):
     sc = scenario(horizon=4.0)
     events = [event("drop", 1.0, 3.0, [], DropSpec(p=0.1, streams="command"), world=True)]
     harness = Harness(sc, events)
-    crashed = Crashable(MemoryTransport(harness.bus))
-    transport = FaultyTransport(crashed, None, np.random.default_rng([0]))
-    recorder = RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack, flush_interval_s=0.0)
-    sink = CrashableSink(recorder)
-
-    def crash(tick: int, t: float) -> None:
-        if tick == 25 and not sink.dead:
-            sink.dead = True
-            crashed.crash()
-            first.request_stop("crashed")
-
-    options = WorldOptions(retransmit_s=0.01, stop_timeout_s=0.1)
-    first = harness.world(options, transport=transport, sinks=(sink,), tick_listeners=(crash,))
-    for i in range(ROBOTS):
-        harness.start_robot(i)
-    await first.run()
-    recorder.close()
-    await asyncio.sleep(0.05)
+    await crash_a_world(harness, tmp_path / "run.mcap", crash_at=25)
 
     # The crash comes as tick 25 is announced: tick 24 was integrated, but a tick's record is written
     # once the next tick's states are out, so the file ends with tick 23 and the run resumes at 24.
@@ -1019,3 +1030,26 @@ async def test_a_realtime_world_that_stalls_keeps_its_pace_after_instead_of_a_bu
     assert np.all(gaps[9:] > 0.5 * sc.dt), gaps  # no burst after the stall: every tick its period
     said = [r.getMessage() for r in caplog.records if "realtime clock was" in r.getMessage()]
     assert len(said) == 1 and said[0].startswith("tick "), said
+
+
+async def test_after_a_world_resumes_from_an_earlier_tick_no_robot_serves_a_pose_of_the_old_ticks(tmp_path):
+    # The recording stops at tick 19 while the robots go on to tick 24: the world resumes at 20, behind
+    # every robot's last pose. Robot 1 takes up its states 50 ms late in ticks 20-29, so the others ask
+    # for its latched pose before it has sent that tick's: they must not be answered with its tick-24
+    # pose (which they would take for tick 20's, newer, and then drop its genuine poses as older).
+    sc = scenario(horizon=4.0)
+    late = event("delay", 2.0, 3.0, [1], DelaySpec(mean_s=0.05, streams="state"))
+    harness = Harness(sc, [late])
+    await crash_a_world(harness, tmp_path / "run.mcap", crash_at=25, record_until=21)
+
+    recording = resume_recording(tmp_path)
+    assert recording.ticks.tolist() == list(range(20))
+    second = harness.world()
+    second.restore(recording)
+    result = await second.run()
+    second.transport.close()
+    await asyncio.gather(*harness.tasks.values())
+
+    assert result.resumed_from == 20
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    assert all(node.counts["world_returns"] == 1 for node in harness.robots.values())
