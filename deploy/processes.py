@@ -244,7 +244,8 @@ def run_world(
         tick_file: keep this file telling the tick the world is on (``TickFile``).
         resume: take up the run recorded in ``out_dir/run.mcap`` by a world that crashed (see
             ``resume_recording``): its ticks are copied into the new recording and the run goes on
-            from the next tick.
+            from the next tick; a file that holds no readable recording, or another scenario's,
+            is left in place and the world exits 1, saying why.
         event_loop: one of ``EVENT_LOOPS``.
 
     Raises:
@@ -255,7 +256,6 @@ def run_world(
     if resume and out_dir is None:
         raise ValueError("resuming needs the run directory of the crashed world")
     faults = faults or WorldFaults()
-    recording = resume_recording(out_dir) if resume else None
     listeners = [TickFile(tick_file)] if tick_file is not None else []
     seed = faults.seed if faults.applied else None
 
@@ -270,10 +270,11 @@ def run_world(
                 return EXIT_BAD_INPUT  # as for a Zenoh endpoint taken: a flag that cannot be used
             transport = stack.enter_context(_open_transport(config, options.mode, None, seed))
             node = WorldNode(transport, keys, scenario, options, sinks, faults, listeners)
-            if recording is not None:
+            if resume:
                 try:
+                    recording = resume_recording(out_dir)
                     node.restore(recording)
-                except ValueError as error:
+                except (OSError, ValueError) as error:  # unreadable, cut short, another run's
                     print(f"world: cannot resume the run in {out_dir}: {error}", file=sys.stderr)
                     return EXIT_ERROR
                 copy_recording(recording, sinks[0])
@@ -401,29 +402,32 @@ def _whole(counters: dict[str, float]) -> dict[str, float | int]:
 
 
 class RecorderOnFirstTick:
-    """The world's ``RunRecorder``, created by ``make`` at the first tick or protocol message written
-    to it (log messages before then are held and written first): a world that fails before its swarm has
-    joined (a join timeout) does not replace an earlier run's recording in its run directory."""
+    """The world's ``RunRecorder``, created by ``make`` at the first tick written to it (log and protocol
+    messages before then are held and written first, in their order): a world that fails or is stopped
+    before it has integrated a tick (a join timeout, a signal while its first tick waits for the swarm)
+    does not replace an earlier run's recording in its run directory."""
 
     def __init__(self, make: Callable[[], Any]) -> None:
         self.make = make
         self.recorder = None
-        self.held: list[tuple[tuple, dict]] = []
+        self.held: list[tuple[str, tuple, dict]] = []
 
     def log(self, *args, **kwargs) -> None:
         """``RunRecorder.log``, held until the recorder exists."""
-        if self.recorder is None:
-            self.held.append((args, kwargs))
-        else:
-            self.recorder.log(*args, **kwargs)
-
-    def write_tick(self, *args, **kwargs) -> None:
-        """``RunRecorder.write_tick``; the first creates the recorder."""
-        self._opened().write_tick(*args, **kwargs)
+        self._write("log", args, kwargs)
 
     def write_protocol(self, *args, **kwargs) -> None:
-        """``RunRecorder.write_protocol``; the first creates the recorder."""
-        self._opened().write_protocol(*args, **kwargs)
+        """``RunRecorder.write_protocol``, held until the recorder exists."""
+        self._write("write_protocol", args, kwargs)
+
+    def write_tick(self, *args, **kwargs) -> None:
+        """``RunRecorder.write_tick``; the first creates the recorder and writes what was held."""
+        if self.recorder is None:
+            self.recorder = self.make()
+            for method, held_args, held_kwargs in self.held:
+                getattr(self.recorder, method)(*held_args, **held_kwargs)
+            self.held.clear()
+        self.recorder.write_tick(*args, **kwargs)
 
     def close(self) -> None:
         """Close the recorder if there is one."""
@@ -436,13 +440,11 @@ class RecorderOnFirstTick:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    def _opened(self):
+    def _write(self, method: str, args: tuple, kwargs: dict) -> None:
         if self.recorder is None:
-            self.recorder = self.make()
-            for args, kwargs in self.held:
-                self.recorder.log(*args, **kwargs)
-            self.held.clear()
-        return self.recorder
+            self.held.append((method, args, kwargs))
+        else:
+            getattr(self.recorder, method)(*args, **kwargs)
 
 
 def _deadline_misses(run) -> tuple[int, int]:

@@ -3,6 +3,7 @@ what is wrong, never a traceback, and nothing is left running."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import socket
@@ -13,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from netutil import child_process, endpoint, expect_line, free_port, unique_run_id
 
 from nsb_swarm.deploy.cmd_swarm import launch_manifest
 from nsb_swarm.deploy.processes import world_summary
@@ -142,20 +144,49 @@ def test_an_agent_stopped_while_it_waits_for_a_world_exits_cleanly(signum):
     assert "no scenario" not in stderr and "Traceback" not in stderr, stderr
 
 
-def test_a_world_stopped_before_its_first_tick_writes_nothing(tmp_path):
+SILENT_ROBOTS = """
+import sys, time, zenoh
+from nsb_swarm.protocol.keys import Keys
+from nsb_swarm.protocol.config import zenoh_config
+keys, port = Keys(sys.argv[1]), sys.argv[2]
+config = zenoh_config(connect=[f"tcp/127.0.0.1:{port}"], multicast=False, lease_s=1.0)
+with zenoh.open(config) as session:
+    states = []
+    session.declare_subscriber(keys.state(0), lambda sample: states.append(sample))
+    tokens = [session.liveliness().declare_token(keys.alive(i)) for i in range(3)]
+    while not states:
+        time.sleep(0.01)
+    print("state", flush=True)
+    sys.stdin.read()
+"""
+"""Three robots that join a world on the port given, say when tick 0's first state comes, and never
+answer it."""
+
+
+@pytest.mark.parametrize("joined", [False, True], ids=["waiting-for-robots", "first-tick-under-way"])
+def test_a_world_stopped_before_its_first_tick_writes_nothing(tmp_path, joined):
+    """Stopped while it waits for its swarm, or once the swarm has joined and tick 0 is announced (its
+    states recorded so far) but before any command came: the earlier run's recording stays."""
     out = tmp_path / "run"
     out.mkdir()
     (out / "run.mcap").write_bytes(b"an earlier run")
+    run, port = unique_run_id("first"), free_port()
     world = subprocess.Popen(
-        [*CLI, "world", *SMALL, "--run", "never-joined", "--out", str(out), "--listen", "tcp/127.0.0.1:0"],
+        [*CLI, "world", *SMALL, "--run", run, "--out", str(out), "--listen", endpoint(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        time.sleep(3.0)  # waiting for robots that never come
-        world.send_signal(signal.SIGTERM)
-        _, stderr = world.communicate(timeout=15)
+        with contextlib.ExitStack() as stack:
+            if joined:
+                robots = stack.enter_context(child_process(SILENT_ROBOTS, run, str(port)))
+                expect_line(robots, "state", timeout=30)
+                time.sleep(0.5)  # tick 0's states sent and handed to the recorder, its commands awaited
+            else:
+                time.sleep(3.0)  # waiting for robots that never come
+            world.send_signal(signal.SIGTERM)
+            _, stderr = world.communicate(timeout=15)
     finally:
         world.kill()
         world.wait()
@@ -174,6 +205,12 @@ def test_a_resume_that_fails_leaves_the_crashed_recording_in_place_to_try_again(
     resumed = _nsb("world", *other, "--run", "r", "--out", str(out), "--resume", "--listen", LOOPBACK)
     assert resumed.returncode == 1 and "cannot resume the run" in resumed.stderr, resumed.stderr
     assert (out / "run.mcap").read_bytes() == before and not (out / "run.1.mcap").exists()
+    (out / "run.mcap").write_bytes(b"garbage")
+    garbage = _nsb("world", *SMALL, "--run", "r", "--out", str(out), "--resume", "--listen", LOOPBACK)
+    assert garbage.returncode == 1 and "Traceback" not in garbage.stderr, garbage.stderr
+    assert f"world: cannot resume the run in {out}: " in garbage.stderr, garbage.stderr
+    assert "not an MCAP file" in garbage.stderr, garbage.stderr
+    assert (out / "run.mcap").read_bytes() == b"garbage" and not (out / "run.1.mcap").exists()
 
 
 def test_a_launch_whose_world_writes_no_run_leaves_the_earlier_run_and_its_launch_json(tmp_path):
