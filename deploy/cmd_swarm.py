@@ -253,6 +253,21 @@ def _add_world_timing(parser: argparse.ArgumentParser, retransmit: str, by_size:
         f"({_by_size('deadline_s') if by_size else 'default 2'})",
     )
     parser.add_argument(
+        "--first-tick-deadline",
+        type=positive_float,
+        default=20.0,
+        metavar="S",
+        help="longest wait for the commands of the first tick the world plays, while the links between "
+        "robots still form (lockstep and realtime; never shorter than --deadline), s (default 20)",
+    )
+    parser.add_argument(
+        "--stop-timeout",
+        type=positive_float,
+        default=5.0,
+        metavar="S",
+        help="at the end, longest wait for the robots to leave once told to stop, s (default 5)",
+    )
+    parser.add_argument(
         "--realtime-factor",
         type=positive_float,
         default=1.0,
@@ -357,6 +372,8 @@ def run_world_command(args: argparse.Namespace) -> int:
         mode=args.clock,
         join_timeout_s=args.join_timeout,
         command_deadline_s=args.deadline,
+        first_tick_deadline_s=args.first_tick_deadline,
+        stop_timeout_s=args.stop_timeout,
         retransmit_s=args.retransmit,
         realtime_factor=args.realtime_factor,
         progress=args.progress,
@@ -434,6 +451,10 @@ def run_launch_command(args: argparse.Namespace) -> int:
         str(args.join_timeout),
         "--deadline",
         str(args.deadline),
+        "--first-tick-deadline",
+        str(args.first_tick_deadline),
+        "--stop-timeout",
+        str(args.stop_timeout),
         "--realtime-factor",
         str(args.realtime_factor),
         "--retransmit",

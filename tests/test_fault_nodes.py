@@ -1053,3 +1053,26 @@ async def test_after_a_world_resumes_from_an_earlier_tick_no_robot_serves_a_pose
     assert result.resumed_from == 20
     assert np.array_equal(result.run.positions, simulate(sc).positions)
     assert all(node.counts["world_returns"] == 1 for node in harness.robots.values())
+
+
+@pytest.mark.parametrize(("first_s", "deadline_s"), [(0.6, 0.1), (0.1, 0.3)])
+async def test_the_first_tick_waits_its_own_deadline_and_never_less_than_the_others(first_s, deadline_s):
+    # Robot 3 joins (its token) but never answers: every tick runs to its deadline.
+    harness = Harness(scenario(horizon=0.3))
+    silent = MemoryTransport(harness.bus)
+    silent.declare_token(KEYS.alive(3))
+    options = WorldOptions(
+        retransmit_s=0.01, command_deadline_s=deadline_s, first_tick_deadline_s=first_s, stop_timeout_s=0.1
+    )
+    world = harness.world(options)
+    for i in range(3):
+        harness.start_robot(i)
+    try:
+        result = await world.run()
+    finally:
+        world.transport.close()
+        silent.close()
+    await asyncio.gather(*harness.tasks.values())
+    durations = np.diff(result.tick_wall_s)  # ticks 0 and 1, start to start
+    first = max(first_s, deadline_s)
+    assert first <= durations[0] < first + 0.4 and deadline_s <= durations[1] < deadline_s + 0.4, durations

@@ -107,12 +107,14 @@ class WorldOptions:
         mode: ``"lockstep"`` or ``"realtime"``.
         join_timeout_s: the longest wait for every robot's liveliness token before the first tick, s.
         command_deadline_s: lockstep: the longest wait for the commands of one tick, s.
-        first_tick_deadline_s: lockstep: the same for the first tick a world plays (tick 0, or the first
-            after a resume), while the links between robots still form, s.
+        first_tick_deadline_s: the same for the first tick a world plays (tick 0, or the first after a
+            resume), while the links between robots still form, in both modes; never shorter than
+            ``command_deadline_s``, s.
         retransmit_s: lockstep: while waiting, send the state again to each live robot whose command has
             not come after a retry delay (``config.retry_delay``) of at least this long, s.
         realtime_factor: realtime: simulated seconds per wall-clock second.
-        stop_timeout_s: at the end, the longest wait for the robots to withdraw their tokens, s.
+        stop_timeout_s: at the end, the longest wait for the robots to withdraw their tokens once told
+            to stop, s.
         progress: print a progress line (tick, live robots, robots arrived) on stderr.
     """
 
@@ -695,7 +697,9 @@ class WorldNode:
         loop = asyncio.get_running_loop()
         self._announce()
         self._write_records()
-        budget = self.options.first_tick_deadline_s if first else self.options.command_deadline_s
+        budget = self.options.command_deadline_s
+        if first:
+            budget = max(budget, self.options.first_tick_deadline_s)
         deadline = loop.time() + budget
         resent, stalled, awaited = False, 0, int(self.members.live.sum())
         retry = loop.time() + self.usual_tick.retry_delay(self.options.retransmit_s)
