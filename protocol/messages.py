@@ -475,21 +475,24 @@ def pose_fields(payload: bytes | bytearray | memoryview, n_robots: int, robot_id
     return tick, t, x, y, stamp
 
 
-def _check_version(data: Mapping[str, Any]) -> None:
+def _check_envelope(data: Mapping[str, Any]) -> str:
+    """The message's type tag, once the envelope (PROTOCOL.md section 4, class 2) and then the version
+    (class 3) have passed."""
     if "v" not in data:
         raise ProtocolError("missing protocol version field 'v'", "envelope")
+    tag = data.get("type")
+    if not isinstance(tag, str):
+        raise ProtocolError(f"missing or non-string message 'type' ({tag!r})", "envelope")
     version = data["v"]
     if type(version) is not int or version != PROTOCOL_VERSION:
         raise ProtocolError(
             f"protocol version {version!r}, this receiver speaks {PROTOCOL_VERSION}", "version"
         )
+    return tag
 
 
 def _message_class(data: Mapping[str, Any], expected: type | tuple[type, ...] | None) -> type[Message]:
-    _check_version(data)
-    tag = data.get("type")
-    if not isinstance(tag, str):
-        raise ProtocolError(f"missing or non-string message 'type' ({tag!r})", "envelope")
+    tag = _check_envelope(data)
     cls = MESSAGE_TYPES.get(tag)
     if cls is None:
         raise ProtocolError(f"unknown message type {tag!r}", "type")
@@ -556,9 +559,9 @@ def decode_scenario(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
             ``scenario`` field is missing, not a map, or accompanied by other fields.
     """
     data = unpack_map(payload)
-    _check_version(data)
-    if data.get("type") != _SCENARIO_TYPE:
-        raise ProtocolError(f"unexpected message type {data.get('type')!r} (expected scenario)", "type")
+    tag = _check_envelope(data)
+    if tag != _SCENARIO_TYPE:
+        raise ProtocolError(f"unexpected message type {tag!r} (expected scenario)", "type")
     _check_field_names(_SCENARIO_TYPE, data, ["scenario"])
     if not isinstance(data["scenario"], dict):
         raise ProtocolError(f"scenario: expected a map, got {type(data['scenario']).__name__}")

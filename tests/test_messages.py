@@ -197,6 +197,9 @@ _GOOD_POSE = msgpack.packb(_pose_map())
         (msgpack.packb(_pose_map(v="1")), "version", "protocol version '1'"),
         (msgpack.packb(_pose_map(type=_DELETE)), "envelope", "missing or non-string message 'type'"),
         (msgpack.packb(_pose_map(type=3)), "envelope", "missing or non-string message 'type'"),
+        # The envelope is checked whole before the version (PROTOCOL.md section 4's order).
+        (msgpack.packb(_pose_map(v=2, type=_DELETE)), "envelope", "missing or non-string message 'type'"),
+        (msgpack.packb(_pose_map(v=2, type=5)), "envelope", "missing or non-string message 'type'"),
         (msgpack.packb(_pose_map(type="teleport")), "type", "unknown message type 'teleport'"),
         (msgpack.packb(_pose_map(position=_DELETE)), "fields", "pose: missing field(s) position"),
         (msgpack.packb(_pose_map(colour="red")), "fields", "pose: unknown field(s) 'colour'"),
