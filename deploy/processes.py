@@ -455,14 +455,6 @@ def _deadline_misses(run) -> tuple[int, int]:
     return int(missed.sum()), int(missed.any(axis=1).sum())
 
 
-def _endpoints(config, which: str) -> list[str]:
-    """The ``listen`` or ``connect`` endpoints of a session of ``config``, for its own mode."""
-    endpoints = json.loads(config.get_json(f"{which}/endpoints"))
-    if isinstance(endpoints, dict):  # Zenoh's per-mode form
-        endpoints = endpoints.get(json.loads(config.get_json("mode")), [])
-    return list(endpoints)
-
-
 def _misses_by_robot(run) -> dict[str, int]:
     """Robot id -> the ticks whose command from it missed the world's deadline, for those with any."""
     if not run.steps:
@@ -473,9 +465,9 @@ def _misses_by_robot(run) -> dict[str, int]:
 
 def _listening(config) -> str:
     """Where a session of ``config`` listens, as its configuration says."""
-    from nsb_swarm.protocol.config import endpoint_port
+    from nsb_swarm.protocol.config import endpoint_port, session_endpoints
 
-    endpoints = _endpoints(config, "listen")
+    endpoints = session_endpoints(config, "listen")
     text = f"listening on {', '.join(endpoints) or 'nothing'}"
     if any(endpoint_port(e) == 0 for e in endpoints):
         text += " (port 0: the system picks one, which nobody is told; give --listen tcp/HOST:PORT)"
@@ -485,11 +477,11 @@ def _listening(config) -> str:
 def _unreachable(config) -> bool:
     """Whether no other session can find one of ``config``: it connects to nothing, scouts nobody by
     multicast, and listens on no port anybody could be told (only port 0, or nothing)."""
-    from nsb_swarm.protocol.config import endpoint_port
+    from nsb_swarm.protocol.config import endpoint_port, session_endpoints
 
-    if _endpoints(config, "connect") or json.loads(config.get_json("scouting/multicast/enabled")):
+    if session_endpoints(config, "connect") or json.loads(config.get_json("scouting/multicast/enabled")):
         return False
-    return all(endpoint_port(e) == 0 for e in _endpoints(config, "listen"))
+    return all(endpoint_port(e) == 0 for e in session_endpoints(config, "listen"))
 
 
 def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:

@@ -215,6 +215,15 @@ _PORTED = re.compile(r"[^/]+/(?P<host>.+):(?P<port>\d+)(?:[?#].*)?")
 """An endpoint with a port: ``proto/HOST:PORT``, maybe followed by ``?metadata`` or ``#config``."""
 
 
+def session_endpoints(config: zenoh.Config, which: str) -> list[str]:
+    """The ``"listen"`` or ``"connect"`` endpoints a session of ``config`` uses in its own mode (the
+    plain list, or its mode's entry of Zenoh's per-mode form ``{"peer": [...], "client": [...]}``)."""
+    endpoints = json.loads(config.get_json(f"{which}/endpoints"))
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(json.loads(config.get_json("mode")), [])
+    return list(endpoints)
+
+
 def endpoint_port(endpoint: str) -> int | None:
     """The port of an endpoint of the form ``proto/HOST:PORT[?metadata][#config]``, None if it has none."""
     match = _PORTED.fullmatch(endpoint)

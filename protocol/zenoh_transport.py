@@ -28,6 +28,7 @@ from nsb_swarm.protocol.config import (
     StreamQoS,
     ZenohSetupError,
     check_qos_mode,
+    session_endpoints,
     stream_qos,
     zenoh_setup_error,
 )
@@ -72,7 +73,7 @@ def open_session(
         ZenohSetupError: it could not open (an endpoint in use, nothing to connect to, ...), naming
             ``what`` could not.
     """
-    endpoints = ", ".join(json.loads(config.get_json("connect/endpoints")))
+    endpoints = ", ".join(session_endpoints(config, "connect"))
     try:
         return zenoh.open(config)
     except zenoh.ZError as error:

@@ -27,6 +27,7 @@ from nsb_swarm.protocol.config import (
     ZenohSetupError,
     add_zenoh_arguments,
     parse_override,
+    session_endpoints,
     stream_qos,
     zenoh_config,
     zenoh_config_from_args,
@@ -42,7 +43,7 @@ from nsb_swarm.protocol.messages import (
     encode_scenario,
 )
 from nsb_swarm.protocol.transport import LivelinessEvent, Sample, TransportClosedError
-from nsb_swarm.protocol.zenoh_transport import ZenohTransport
+from nsb_swarm.protocol.zenoh_transport import ZenohTransport, open_session
 
 network = pytest.mark.network
 
@@ -525,3 +526,22 @@ def test_a_process_exits_promptly_through_close(ending, returncode):
         started = time.monotonic()
         assert child.wait(timeout=5) == returncode
         assert time.monotonic() - started < 3.0
+
+
+@network
+def test_a_client_session_reads_zenohs_per_mode_endpoints_for_its_own_mode(caplog):
+    port = free_port()  # nobody listens there
+    config = zenoh_config(mode="client", multicast=False)
+    config.insert_json5("connect/endpoints", json.dumps({"client": [endpoint(port)]}))
+    assert session_endpoints(config, "connect") == [endpoint(port)]
+    with caplog.at_level("WARNING", logger="nsb_swarm.protocol"), pytest.raises(ZenohSetupError):
+        open_session(config, client_wait_s=0.3)
+    assert f"nothing to connect to at {endpoint(port)} yet" in caplog.text
+    # A map with nothing for a client: nothing to wait for, it fails at once.
+    config.insert_json5("connect/endpoints", json.dumps({"peer": [endpoint(port)]}))
+    assert session_endpoints(config, "connect") == []
+    caplog.clear()
+    started = time.monotonic()
+    with pytest.raises(ZenohSetupError):
+        open_session(config, client_wait_s=30.0)
+    assert time.monotonic() - started < 5.0 and "nothing to connect to" not in caplog.text
