@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -100,21 +101,29 @@ def _raw_world(
     """The baseline's world: tick + N states out, N commands in, per tick; puts its result (or the
     reason it has none) on ``results``."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
+    code = 0
     try:
-        with _raw_session(True, endpoint, topology, lease_s) as session:
-            session.declare_subscriber(
-                f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
-            )
-            joined: set[str] = set()
-            session.liveliness().declare_subscriber(f"raw/{run}/ready/*", _membership(joined), history=True)
-            try:
-                results.put(_raw_ticks(session, run, n, ticks, sizes, inbox, joined))
-            finally:
-                _stop_all(session, f"raw/{run}/stop", joined)
+        try:
+            with _raw_session(True, endpoint, topology, lease_s) as session:
+                session.declare_subscriber(
+                    f"raw/{run}/robot/*/command", lambda s: inbox.put(s.payload.to_bytes())
+                )
+                joined: set[str] = set()
+                session.liveliness().declare_subscriber(
+                    f"raw/{run}/ready/*", _membership(joined), history=True
+                )
+                try:
+                    result = _raw_ticks(session, run, n, ticks, sizes, inbox, joined)
+                finally:
+                    _stop_all(session, f"raw/{run}/stop", joined)
+        except Exception as error:  # the session would not open, a put failed, ...: say why
+            traceback.print_exc()
+            result, code = {"error": f"its world failed: {error}"}, 1
+        results.put(result)
         results.close()
         results.join_thread()  # the queue's feeder thread must flush before os._exit
     finally:
-        os._exit(0)
+        os._exit(code)
 
 
 def _raw_ticks(session, run: str, n: int, ticks: int, sizes: dict, inbox, joined: set[str]) -> dict:

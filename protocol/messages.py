@@ -53,6 +53,7 @@ __all__ = [
     "encode_scenario",
     "encode_sensed_states",
     "plausible",
+    "plausible_surroundings",
     "plausible_xy",
     "pose_fields",
     "PoseFields",

@@ -198,3 +198,25 @@ def test_without_thread_names_every_other_thread_counts_as_zenoh(monkeypatch):
     monkeypatch.setattr(bench_swarm, "_thread_name", lambda pid, tid: None)  # no /proc here
     groups = _by_group(bench_swarm.thread_times(psutil.Process()))
     assert groups["main"] > 0 and "callbacks" not in groups
+
+
+@pytest.mark.timeout(60)
+def test_a_baseline_world_that_fails_says_why_instead_of_exiting_0_with_nothing():
+    import multiprocessing
+    import socket
+
+    from nsb_swarm.deploy.bench_swarm import _raw_world, message_sizes
+
+    context = multiprocessing.get_context("fork")
+    results = context.Queue()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        world = context.Process(
+            target=_raw_world, args=(endpoint, "peer", 1.0, "taken", 3, 5, message_sizes(3), results)
+        )
+        world.start()
+        world.join(timeout=30)
+    assert world.exitcode == 1
+    assert results.get(timeout=5)["error"].startswith("its world failed: "), "no reason given"
