@@ -249,6 +249,8 @@ class ProcessSampler:
     smaps, about 0.2 ms of CPU taken from the swarm being measured, per process and sample.
     """
 
+    PERIOD_S = 0.25
+    """How often ``_watch`` samples the processes' CPU times, s."""
     MEMORY_PERIOD_S = 1.0
 
     def __init__(self, pids: dict[str, int]) -> None:
@@ -352,7 +354,7 @@ def _watch(running: Callable[[float], bool], sampler: ProcessSampler, timeout_s:
     deadline = time.monotonic() + timeout_s
     while True:
         sampler.sample()
-        if not running(0.25):
+        if not running(sampler.PERIOD_S):
             return
         if time.monotonic() > deadline:
             raise TimeoutError(f"the run did not finish within {timeout_s} s")
@@ -615,10 +617,17 @@ def _measure_size(n: int, ticks: int, args) -> dict[str, Any]:
             runs[name].append(_measured(n, name, measures[name]))
     row.update(runs)
     row.update(_summary(runs))
-    print(_row(n, row), flush=True)
+    lines = [_row(n, row)]
     if "compact_ratio" in row and "swarm_ticks_per_s" in row:
-        print(_compact_row(n, row), flush=True)
-    print(_threads_row(n, row), flush=True)
+        lines.append(_compact_row(n, row))
+    lines.append(_threads_row(n, row))
+    if any(UNSAMPLED in line for line in lines):
+        lines.append(
+            f"N={n:4d}  {UNSAMPLED}: not sampled, the runs' steady part (the ticks after the warm-up) was "
+            f"too short for two CPU samples (a process's every {ProcessSampler.PERIOD_S:g} s, its threads' "
+            f"every {ProcessSampler.MEMORY_PERIOD_S:g} s): give more --ticks"
+        )
+    print("\n".join(lines), flush=True)
     return row
 
 
@@ -737,9 +746,13 @@ def _threads_row(n: int, row: dict) -> str:
     return f"N={n:4d}  robot CPU by thread, ms/tick steady: " + ", ".join(parts)
 
 
+UNSAMPLED = "n/a*"
+"""What the table prints for a CPU figure the runs were too short to sample (a footnote says so)."""
+
+
 def _ms(value: float) -> str:
-    """A figure for the table; n/a where the run was too short to sample it (threads: every second)."""
-    return f"{value:.2f}" if math.isfinite(value) else "n/a"
+    """A CPU figure for the table; ``UNSAMPLED`` where the run was too short to sample it."""
+    return f"{value:.2f}" if math.isfinite(value) else UNSAMPLED
 
 
 def _compact_row(n: int, row: dict) -> str:

@@ -13,8 +13,10 @@ ONE_SHORT_ROUND = ["--robots", "3", "--ticks", "20", "--warmup", "5", "--no-comp
 """bench swarm flags for one round of a 3-robot baseline and swarm, 20 ticks each."""
 
 
-def _bench(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "nsb_swarm.deploy.cli", "bench", *args], check=True, timeout=170)
+def _bench(*args: str) -> str:
+    """Run ``nsb-swarm bench ARGS``; its output."""
+    command = [sys.executable, "-m", "nsb_swarm.deploy.cli", "bench", *args]
+    return subprocess.run(command, check=True, timeout=170, capture_output=True, text=True).stdout
 
 
 @pytest.mark.timeout(180)
@@ -46,7 +48,15 @@ def _not_json(constant: str):
 @pytest.mark.timeout(180)
 def test_bench_swarm_writes_its_figures(tmp_path):
     out = tmp_path / "swarm.json"
-    _bench("swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--rounds", "2", "--out", str(out))
+    printed = _bench(
+        "swarm", "--robots", "3", "--ticks", "30", "--warmup", "5", "--rounds", "2", "--out", str(out)
+    )
+    figures, notes = [], []
+    for line in printed.splitlines():
+        (notes if line.startswith("N=   3  n/a*: not sampled") else figures).append(line)
+    assert bool(notes) == any("n/a*" in line for line in figures), (
+        printed
+    )  # a figure not sampled is explained
     row = json.loads(out.read_text(), parse_constant=_not_json)["sizes"]["3"]  # strict JSON: no NaN
     assert [len(row[run]) for run in ("raw", "swarm", "compact")] == [3, 2, 2]  # baseline around each round
     for run in (*row["raw"], *row["swarm"], *row["compact"]):
