@@ -89,11 +89,10 @@ def run_simulate(args: argparse.Namespace) -> int:
 def simulate_summary(m: dict[str, Any], out: str) -> str:
     goal, hits = m["goal"], m["collisions"]
     within = "yes" if goal["converged"] else "no"
-    reached = (
-        f", all within {goal['radius']:g} m from t = {goal['time_100']:.1f} s"
-        if goal["time_100"] is not None
-        else ""
-    )
+    reached = ""
+    if goal["time_100"] is not None:  # the first time every robot was within the radius
+        reached = f", all within {goal['radius']:g} m first at t = {goal['time_100']:.1f} s"
+        reached += "" if goal["converged"] else ", not at the end"
     clearance = "n/a" if m["min_clearance"] is None else f"{m['min_clearance']:.2f} m"
     return (
         f"{m['scenario']} seed {m['seed']}: {m['robots']} robots, {m['steps']} steps\n"

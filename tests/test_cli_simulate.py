@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nsb_swarm.deploy.cmd_simulate import ProgressLine
+from nsb_swarm.deploy.cmd_simulate import ProgressLine, simulate_summary
 from nsb_swarm.world.rundir import read_run
 
 CLI = [sys.executable, "-m", "nsb_swarm.deploy.cli"]
@@ -160,3 +160,23 @@ def test_progress_written_to_a_file_or_pipe_is_whole_lines():
     lines = stream.getvalue().splitlines()
     assert "\r" not in stream.getvalue() and len(lines) == 2  # the first, then the final: 5 s apart
     assert lines[0].startswith("work: 1/5 (20 %)") and lines[1].startswith("work: 5/5 (100 %)")
+
+
+@pytest.mark.parametrize("converged", [True, False])
+def test_the_summary_says_when_the_swarm_was_first_all_in_and_whether_it_stayed(converged):
+    goal = {"converged": converged, "radius": 10.0, "time_100": 77.8}
+    goal.update(final_distance_mean=3.0 if converged else 11.7, final_distance_max=6.0 if converged else 13.8)
+    metrics = {
+        "scenario": "fig2a",
+        "seed": 0,
+        "robots": 8,
+        "steps": 2000,
+        "collisions": {"obstacle": {"robots": 0}, "robot": {"pairs": 0}},
+        "min_clearance": 1.0,
+        "safety_zone": {"max_penetration": 0.0},
+        "goal": goal,
+    }
+    line = simulate_summary(metrics, "runs/x").splitlines()[3]
+    assert ("converged: yes" if converged else "converged: no") in line
+    tail = "all within 10 m first at t = 77.8 s" + ("" if converged else ", not at the end")
+    assert line.endswith(tail + ")"), line
