@@ -94,7 +94,7 @@ class AgentOptions:
 
     robot_id: int
     mode: str = "lockstep"
-    pose_deadline_s: float = 2.0
+    pose_deadline_s: float = 1.0
     retransmit_s: float = 0.1
     startup_timeout_s: float = 30.0
     world_timeout_s: float = 30.0

@@ -536,7 +536,7 @@ def bench_lockstep(
     sets = [f"--set=robots.count={n}", f"--set=run.horizon={horizon!r}"]
     sets += [f"--set={key}={json.dumps(value)}" for key, value in settings]
     timing_flags = ["--lease", str(timing.lease_s), "--retransmit", str(timing.retransmit_s)]
-    timing_flags += ["--deadline", str(timing.deadline_s), "--pose-deadline", str(timing.deadline_s)]
+    timing_flags += ["--deadline", str(timing.deadline_s), "--pose-deadline", str(timing.pose_deadline_s)]
     with tempfile.TemporaryDirectory() as out:
         argv = [sys.executable, "-m", "nsb_swarm.deploy.cli", "launch", "--case", "a", *sets, "--out", out]
         argv += ["--topology", topology, "--join-timeout", "120", *timing_flags, "--quiet"]

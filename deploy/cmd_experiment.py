@@ -60,8 +60,8 @@ def add_parsers(subparsers: Any) -> None:
         type=positive_float,
         default=2.0,
         metavar="S",
-        help="lockstep: the world's longest wait for the commands of one tick, s (default 2); a lost "
-        "state or command costs this much",
+        help="lockstep: the world's longest wait for the commands of one tick, s (default 2); the robots "
+        "wait half of it for their neighbours' poses",
     )
     parser.add_argument(
         "--stall",

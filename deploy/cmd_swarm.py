@@ -78,9 +78,11 @@ def add_parsers(subparsers: Any) -> None:
     agent.add_argument(
         "--pose-deadline",
         type=positive_float,
-        default=2.0,
+        default=DEFAULT_TIMING.pose_deadline_s,
         metavar="S",
-        help="lockstep: longest wait for the neighbours' poses of a tick, s (default 2)",
+        help="lockstep: longest wait for the neighbours' poses of a tick, s (default "
+        f"{DEFAULT_TIMING.pose_deadline_s:g}: keep it below the world's --deadline, "
+        f"{DEFAULT_TIMING.deadline_s:g} by default, so that a robot answers in time when a neighbour stalls)",
     )
     agent.add_argument(
         "--startup-timeout",
@@ -186,8 +188,8 @@ def add_parsers(subparsers: Any) -> None:
         "--pose-deadline",
         type=positive_float,
         metavar="S",
-        help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s "
-        f"({_by_size('deadline_s')})",
+        help="lockstep: each robot's longest wait for its neighbours' poses of a tick, s (default half "
+        "of --deadline, so that the others answer in time when one robot stalls)",
     )
     launch.add_argument(
         "--run", type=key_chunk, metavar="RUN_ID", help="run id (default: a fresh random one)"
@@ -524,7 +526,7 @@ def _unusable_launch(args: argparse.Namespace, n: int) -> str:
 
 def _fill_by_size(args: argparse.Namespace, n: int) -> None:
     """Resolve ``--topology auto`` and every timing flag left unset for a swarm of ``n`` robots."""
-    from nsb_swarm.deploy.launch import timing_for, topology_for
+    from nsb_swarm.deploy.launch import pose_deadline_for, timing_for, topology_for
 
     args.topology = topology_for(n, args.topology)
     timing = timing_for(n)
@@ -532,10 +534,11 @@ def _fill_by_size(args: argparse.Namespace, n: int) -> None:
         ("lease", timing.lease_s),
         ("retransmit", timing.retransmit_s),
         ("deadline", timing.deadline_s),
-        ("pose_deadline", timing.deadline_s),
     ):
         if getattr(args, flag) is None:
             setattr(args, flag, value)
+    if args.pose_deadline is None:
+        args.pose_deadline = pose_deadline_for(args.deadline)
 
 
 class _TerminatedError(Exception):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nsb_swarm.deploy.launch import Child, Swarm
+from nsb_swarm.deploy.launch import Child, Swarm, pose_deadline_for
 from nsb_swarm.deploy.nemesis import CONT, HEAL, Action, Nemesis, TickReading, plan, read_tick_file, tcp_ports
 from nsb_swarm.deploy.netfaults import Capabilities, NetNamespace
 from nsb_swarm.deploy.schedule import Experiment, FaultEvent
@@ -51,7 +51,8 @@ class RunOptions:
 
     Attributes:
         lease_s: the Zenoh transport lease of every process: a hung process is noticed after it, s.
-        deadline_s: lockstep: the world's longest wait for the commands of one tick, s.
+        deadline_s: lockstep: the world's longest wait for the commands of one tick, s (the robots'
+            for their neighbours' poses: ``pose_deadline_for`` it, half).
         join_timeout_s: the world's longest wait for every robot to join, s.
         stall_s: a run whose world reports no new tick for this long is stopped as stalled, s.
         timeout_s: a run still going after this long is stopped (None: no limit but the stall), s.
@@ -380,8 +381,9 @@ def _world_args(spec: RunSpec, tick_file: Path, faults_file: Path | None) -> lis
     return args + (["--faults", str(faults_file)] if faults_file else [])
 
 
-def _agent_args(faults_file: Path | None) -> list[str]:
-    return ["--clock", "lockstep", *(["--faults", str(faults_file)] if faults_file else [])]
+def _agent_args(spec: RunSpec, faults_file: Path | None) -> list[str]:
+    args = ["--clock", "lockstep", "--pose-deadline", str(pose_deadline_for(spec.options.deadline_s))]
+    return args + (["--faults", str(faults_file)] if faults_file else [])
 
 
 def describe_action(record: dict[str, Any]) -> str:
@@ -502,7 +504,7 @@ def _launch_and_watch(
             stack.enter_context(inside_namespace(namespace.plan.name))
         swarm = stack.enter_context(Swarm(extra=["--lease", str(spec.options.lease_s)]))
         target = SwarmTarget(
-            swarm, spec, _world_args(spec, tick_file, faults_file), _agent_args(faults_file), namespace
+            swarm, spec, _world_args(spec, tick_file, faults_file), _agent_args(spec, faults_file), namespace
         )
         nemesis = Nemesis(plan(spec.events, spec.dt), target)
         target.start_world()

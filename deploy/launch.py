@@ -40,12 +40,25 @@ sessions, and at N = 100 a raw Zenoh mesh did not form on the 2-core machine wit
 
 @dataclass(frozen=True)
 class Timing:
-    """A swarm's timing flags: ``--lease`` of every process, ``--retransmit``, and the world's
-    ``--deadline`` and the robots' ``--pose-deadline``, all seconds."""
+    """A swarm's timing flags: ``--lease`` of every process, ``--retransmit``, the world's ``--deadline``
+    and the robots' ``--pose-deadline`` (``pose_deadline_for`` of the world's), all seconds."""
 
     lease_s: float
     retransmit_s: float
     deadline_s: float
+
+    @property
+    def pose_deadline_s(self) -> float:
+        """The robots' ``--pose-deadline``: ``pose_deadline_for(deadline_s)``."""
+        return pose_deadline_for(self.deadline_s)
+
+
+def pose_deadline_for(deadline_s: float) -> float:
+    """The robots' longest wait for their neighbours' poses under a world whose command deadline is
+    ``deadline_s`` (s): half of it. When one robot stalls, the others stop waiting for its pose, answer
+    with the freshest they hold, and their commands still come before the world's deadline; with equal
+    deadlines every robot would miss the tick with the stalled one."""
+    return deadline_s / 2
 
 
 DEFAULT_TIMING = Timing(lease_s=DEFAULT_LEASE_S, retransmit_s=0.1, deadline_s=2.0)

@@ -21,6 +21,7 @@ from nsb_swarm.agent.node import (
     RobotNode,
     on_the_clock,
 )
+from nsb_swarm.deploy.launch import pose_deadline_for
 from nsb_swarm.deploy.processes import TickFile, copy_recording, keep_crashed_recording, resume_recording
 from nsb_swarm.deploy.schedule import (
     BiasVelocityParams,
@@ -1076,3 +1077,22 @@ async def test_the_first_tick_waits_its_own_deadline_and_never_less_than_the_oth
     durations = np.diff(result.tick_wall_s)  # ticks 0 and 1, start to start
     first = max(first_s, deadline_s)
     assert first <= durations[0] < first + 0.4 and deadline_s <= durations[1] < deadline_s + 0.4, durations
+
+
+@pytest.mark.parametrize("rule", ["half", "equal"])
+async def test_a_stalled_robot_misses_the_deadline_alone_when_the_pose_deadline_is_half_the_worlds(rule):
+    # Robot 2 takes up its tick-10 state a whole second late (a stall, its token still there); the
+    # others wait for its pose of tick 10 until their pose deadline, then answer with its freshest.
+    deadline_s = 0.4
+    pose_deadline_s = pose_deadline_for(deadline_s) if rule == "half" else deadline_s
+    stall = event("delay", 1.0, 1.1, [2], DelaySpec(mean_s=1.0, streams="state"))
+    harness = Harness(scenario(horizon=2.0), [stall])
+    world = harness.world(WorldOptions(retransmit_s=0.01, command_deadline_s=deadline_s))
+    options = {i: {"pose_deadline_s": pose_deadline_s} for i in range(ROBOTS)}
+    result = await harness.play(world, options)
+    missed = result.run.extras["deadline_miss"]
+    by_robot = {i: int(n) for i, n in enumerate(missed.sum(axis=0).tolist()) if n}
+    if rule == "half":
+        assert set(by_robot) == {2}, by_robot
+    else:  # the others' waits end with the world's: they miss the tick with the stalled robot
+        assert set(by_robot) > {2}, by_robot

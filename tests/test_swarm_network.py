@@ -32,7 +32,7 @@ from nsb_swarm.world.scenario import interaction_reach, load_case
 
 pytestmark = pytest.mark.network
 
-TOLERANT = ["--lease", "5", "--deadline", "10", "--pose-deadline", "10"]
+TOLERANT = ["--lease", "5", "--deadline", "10", "--pose-deadline", "5"]
 """Timing for the tests of determinism: on a loaded machine a starved process must not drop out of the
 swarm or miss a deadline, which would (rightly) change the run; these tests check the numbers, not speed."""
 
