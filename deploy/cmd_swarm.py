@@ -556,15 +556,17 @@ def _signal_of(stop: BaseException) -> signal.Signals:
 @contextlib.contextmanager
 def launch_manifest(out: Path):
     """Yield the path of ``out/launch.json`` for the launcher to write; on the way out, if the world wrote
-    no run (``world.json`` unchanged: the swarm did not join, or it was stopped first), put back the
-    launch.json that was there (or remove the new one), so that the directory keeps the run it held."""
-    manifest, world_json = out / "launch.json", out / "world.json"
+    nothing (``world.json`` and ``run.mcap`` unchanged: the swarm did not join, or it was stopped first),
+    put back the launch.json that was there (or remove the new one), so that the directory keeps the run
+    it held. A world that died mid-run leaves its recording (which ``world --resume`` takes up), and
+    this launch.json beside it."""
+    manifest, written = out / "launch.json", (out / "world.json", out / "run.mcap")
     earlier = manifest.read_bytes() if manifest.is_file() else None
-    earlier_run = _file_stamp(world_json)
+    earlier_run = [_file_stamp(path) for path in written]
     try:
         yield manifest
     finally:
-        if _file_stamp(world_json) == earlier_run:
+        if [_file_stamp(path) for path in written] == earlier_run:
             if earlier is None:
                 manifest.unlink(missing_ok=True)
             else:
@@ -577,42 +579,71 @@ def _file_stamp(path: Path) -> tuple[int, int] | None:
 
 
 def _supervise(swarm, world) -> int:
-    """Watch the children until the world ends; Ctrl-C (SIGINT) or SIGTERM lets the world write what it
-    has, then stops all, and the launcher exits once they have. A second one kills every child at once
-    (the run directory may then lack the world's files) and exits with 128 + its number."""
+    """Watch the children until the world ends, and return the launcher's exit code.
+
+    Ctrl-C (SIGINT) or SIGTERM lets the world write what it has, then stops all; the launcher exits once
+    they have, with 128 + the signal's number (the run written so far: a script must not take it for a
+    finished one). A second one kills every child at once (the run directory may then lack the world's
+    files), with the same code. A router that dies ends the run the same way (nothing can reach anything
+    any more and the launcher does not restart it; the robots, whom the world's stop cannot reach, are
+    stopped by the launcher), with 1. A world that dies leaves the robots nothing to do: they are
+    stopped at once, and the code is the world's (128 + S for a signal S).
+    """
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    stopped_by, router_lost = None, False
     try:
         try:
             while world.process.is_alive():
-                swarm.report_deaths()
+                ended = swarm.report_deaths()
+                if not router_lost and any(child.name == "router" for child in ended):
+                    router_lost = True
+                    _say("launcher: the router is gone and nothing can reach anything: stopping the run")
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(world.pid, signal.SIGTERM)
                 world.process.join(0.2)
         except (KeyboardInterrupt, _TerminatedError) as stop:
-            signum = _signal_of(stop)
-            text = f"launcher: {signum.name}, stopping the swarm (once more to kill it at once)"
-            print(f"{after_status(sys.stderr)}{text}", file=sys.stderr)
+            stopped_by = _signal_of(stop)
+            _say(f"launcher: {stopped_by.name}, stopping the swarm (once more to kill it at once)")
             # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher
             # alone only the launcher: pass it on, so that the world writes the run so far and stops the
             # robots.
             with contextlib.suppress(ProcessLookupError):
-                os.kill(world.pid, signum)
+                os.kill(world.pid, stopped_by)
             world.process.join(30.0)
     except (KeyboardInterrupt, _TerminatedError) as again:
         signum = _signal_of(again)
         for sig in (signal.SIGINT, signal.SIGTERM):  # a third one must not interrupt the killing
             signal.signal(sig, signal.SIG_IGN)
-        text = f"launcher: {signum.name} again, killing the swarm; the run directory may be incomplete"
-        print(f"{after_status(sys.stderr)}{text}", file=sys.stderr)
+        _say(f"launcher: {signum.name} again, killing the swarm; the run directory may be incomplete")
         swarm.stop(grace_s=0.0)
         return 128 + signum
     finally:
         signal.signal(signal.SIGTERM, previous)
     swarm.report_deaths()
+    code = world.process.exitcode  # None only if a signalled world did not end within 30 s
+    if router_lost:
+        swarm.stop()  # the world's stop could not reach them
+    elif code != 0 and stopped_by is None:
+        _say("launcher: the world is gone: stopping the robots")
+        swarm.stop()
+    _await_robots(swarm)
+    if stopped_by is not None or router_lost:
+        if code == 0:
+            _say("launcher: the run so far is written")
+        return 1 if stopped_by is None else 128 + stopped_by
+    return 128 - code if code < 0 else code  # a world killed by signal S: 128 + S, as a shell says
+
+
+def _await_robots(swarm, timeout_s: float = 10.0) -> None:
+    """Give the robots ``timeout_s`` to exit on their own (the world has told them to stop), reporting
+    those that fail."""
     robots = [c for c in swarm.children.values() if c.name.startswith("robot")]
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + timeout_s
     for child in robots:
         child.process.join(max(0.0, deadline - time.monotonic()))
     swarm.report_deaths()
-    code = world.process.exitcode
-    if code is None:
-        return 1
-    return 128 - code if code < 0 else code  # a world killed by signal S: 128 + S, as a shell says
+
+
+def _say(text: str) -> None:
+    """A launcher line on stderr, after the progress line if one is shown."""
+    print(f"{after_status(sys.stderr)}{text}", file=sys.stderr, flush=True)

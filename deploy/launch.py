@@ -137,8 +137,22 @@ def die_with_parent(parent_pid: int) -> None:
             os.kill(os.getpid(), signal.SIGTERM)
 
 
-def _orphan_free(parent_pid: int, target, args: tuple) -> None:
+PR_SET_NAME = 15
+"""Linux ``prctl`` option: the process's name as ``ps -o comm``, ``top`` and ``pgrep`` show it."""
+
+
+def name_process(name: str) -> None:
+    """Name this process ``nsb-<name>`` (spaces as dashes, at most the kernel's 15 bytes) on Linux, so
+    that ``top``, ``pgrep nsb-robot`` and ``ps -o pid,comm`` tell the world, each robot and the router
+    apart; the threads it starts afterwards take the name too, until they name themselves (Zenoh's do)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).prctl(PR_SET_NAME, f"nsb-{name}".replace(" ", "-").encode()[:15])
+
+
+def _orphan_free(parent_pid: int, name: str, target, args: tuple) -> None:
     die_with_parent(parent_pid)
+    name_process(name)
     target(*args)
 
 
@@ -237,7 +251,8 @@ class Swarm:
         """Fork a child running ``target(*args)`` (which should end with ``os._exit``); the child ends
         with this process (``die_with_parent``)."""
         parent = os.getpid()
-        process = _FORK.Process(target=_orphan_free, args=(parent, target, args), name=name, daemon=False)
+        body = (parent, name, target, args)
+        process = _FORK.Process(target=_orphan_free, args=body, name=name, daemon=False)
         process.start()
         child = Child(name, argv or [], process)
         self.children[name] = child

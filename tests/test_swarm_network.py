@@ -28,6 +28,7 @@ from swarmutil import (
 from nsb_swarm.protocol.config import zenoh_config
 from nsb_swarm.protocol.keys import PROTOCOL_VERSION, Keys
 from nsb_swarm.protocol.messages import Command, Pose, encode
+from nsb_swarm.world.recording import read_recording
 from nsb_swarm.world.scenario import interaction_reach, load_case
 
 pytestmark = pytest.mark.network
@@ -132,8 +133,9 @@ def test_a_sigint_or_sigterm_stops_the_swarm_and_writes_the_run_so_far(tmp_path,
         else:
             proc.send_signal(signum)
         code, err = finish(proc, 20)
-    assert code == 0, err
+    assert code == 128 + signum, err  # the run written so far, not a finished one
     assert f"launcher: {signal.Signals(signum).name}, stopping the swarm" in err
+    assert "launcher: the run so far is written" in err
     world = world_json(tmp_path)
     assert world["stop_reason"] == signal.Signals(signum).name and 0 < world["ticks"] < 2000
     assert len(trajectory(tmp_path)["positions"]) == world["ticks"] + 1
@@ -170,6 +172,37 @@ def test_a_launcher_killed_outright_takes_its_swarm_with_it(tmp_path):
     assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
     world = world_json(tmp_path)  # each child ended as on SIGTERM: the world wrote the run so far
     assert world["stop_reason"] == "SIGTERM" and 0 < world["ticks"] < 2000
+
+
+@pytest.mark.timeout(120)
+def test_a_world_that_dies_mid_run_has_its_robots_stopped_at_once_and_its_recording_kept(tmp_path):
+    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)
+        killed = time.monotonic()
+        os.kill(manifest["pids"]["world"], signal.SIGKILL)
+        code, err = finish(proc, 30)
+        took = time.monotonic() - killed
+    assert code == 128 + signal.SIGKILL, err
+    assert "launcher: the world is gone: stopping the robots" in err
+    assert took < 9.0, took  # the robots would wait 30 s for a world to come back; the launcher waited 10
+    assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+    assert (tmp_path / "launch.json").exists()  # beside the recording a `world --resume` takes up
+    assert read_recording(tmp_path / "run.mcap").ticks.size > 0
+
+
+@pytest.mark.timeout(120)
+def test_a_router_that_dies_ends_the_run_written_so_far_with_exit_1(tmp_path):
+    with launched(launch_argv(tmp_path, "a", SMALL, ["--topology", "router"])) as proc:
+        manifest = wait_for_manifest(tmp_path, proc)
+        time.sleep(3.0)
+        os.kill(manifest["pids"]["router"], signal.SIGKILL)
+        code, err = finish(proc, 60)
+    assert code == 1, err
+    assert "launcher: the router is gone" in err and "launcher: the run so far is written" in err
+    world = world_json(tmp_path)
+    assert world["stop_reason"] == "SIGTERM" and 0 < world["ticks"] < 2000
+    assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
 
 
 @pytest.mark.timeout(240)
