@@ -71,8 +71,10 @@ def validate_params(params: ControllerParams) -> None:
     unknown = [name for name in params.stack if name not in TASK_NAMES]
     if unknown:
         raise ValueError(f"unknown tasks {unknown} in the stack; known: {TASK_NAMES}")
-    if len(set(params.stack)) != len(params.stack) or not params.stack:
-        raise ValueError(f"the stack must name each task at most once and hold one, got {params.stack}")
+    if not params.stack:
+        raise ValueError(f"the stack must name at least one task (known: {TASK_NAMES})")
+    if len(set(params.stack)) != len(params.stack):
+        raise ValueError(f"the stack must name each task at most once, got {params.stack}")
     if params.obstacle_mode not in OBSTACLE_MODES:
         raise ValueError(f"obstacle_mode must be one of {OBSTACLE_MODES}, got {params.obstacle_mode!r}")
     if params.pinv not in PINV_MODES:

@@ -102,7 +102,7 @@ def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAUL
             try:
                 reason = await node.run()
             except TimeoutError as error:
-                print(f"robot {options.robot_id}: {error}", file=sys.stderr)
+                print(f"robot {options.robot_id}: {error}{_alone_hint(transport, config)}", file=sys.stderr)
                 return EXIT_ERROR
             except NotInThisRunError as error:
                 print(f"robot {options.robot_id}: {error}", file=sys.stderr)
@@ -461,6 +461,17 @@ def _misses_by_robot(run) -> dict[str, int]:
         return {}
     counts = run.extras["deadline_miss"].sum(axis=0).tolist()
     return {str(i): n for i, n in enumerate(counts) if n}
+
+
+def _alone_hint(transport, config) -> str:
+    """What to add to a robot's 'no scenario' when its session reached no other session at all: the
+    world may well be running, but not where this robot looks for it."""
+    if transport.reaches_anyone() is not False:
+        return ""
+    from nsb_swarm.protocol.config import session_endpoints
+
+    where = ", ".join(session_endpoints(config, "connect")) or "nothing (no --connect)"
+    return f"; this robot's session reached no other (it connects to {where}): is the world listening there?"
 
 
 def _listening(config) -> str:

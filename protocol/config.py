@@ -230,18 +230,27 @@ def endpoint_port(endpoint: str) -> int | None:
     return None if match is None else int(match["port"])
 
 
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock", "shm")
+"""Every link protocol of Zenoh's releases (which ones a build has depends on its features)."""
+
+
 def check_endpoint(endpoint: str, connecting: bool) -> None:
-    """Refuse an IP endpoint (tcp, udp, tls, quic) without a port or with one out of range, which Zenoh
-    takes without a word and then never connects to (a peer keeps trying, silently); ``connecting``:
-    port 0 (a free port, for listening) cannot be connected to. Other protocols are left to Zenoh.
+    """Refuse what Zenoh takes without a word and then never connects to (a peer keeps trying,
+    silently; a client for its whole wait): a protocol no Zenoh has (``tpc/...``), or an IP endpoint
+    (tcp, udp, tls, quic) without a port or with one out of range; ``connecting``: port 0 (a free
+    port, for listening) cannot be connected to. The rest of other protocols' endpoints is left to Zenoh.
 
     Raises:
         ValueError: saying what is wrong with ``endpoint``.
     """
-    protocol = endpoint.partition("/")[0]
+    protocol, slash, _ = endpoint.partition("/")
+    what = "connect" if connecting else "listen"
+    if slash and protocol not in ZENOH_PROTOCOLS:  # without one, Zenoh's own message says the form
+        raise ValueError(
+            f"{what} endpoint {endpoint}: {protocol!r} is not a Zenoh protocol ({', '.join(ZENOH_PROTOCOLS)})"
+        )
     if protocol not in ("tcp", "udp", "tls", "quic"):
         return
-    what = "connect" if connecting else "listen"
     port = endpoint_port(endpoint)
     if port is None:
         raise ValueError(f"{what} endpoint {endpoint}: expected {protocol}/HOST:PORT")

@@ -103,6 +103,11 @@ class Transport(ABC):
         """Whether ``close`` has been called."""
         return self._closed
 
+    def reaches_anyone(self) -> bool | None:
+        """Whether the transport is connected to any other session now; None where that is not known
+        (a medium with no connections, like the memory bus)."""
+        return None
+
     @abstractmethod
     def put(self, key: str, payload: bytes, stream: str) -> None:
         """Publish ``payload`` on the concrete ``key`` with the QoS of ``stream`` (see config.STREAMS).
@@ -260,6 +265,9 @@ class TransportWrapper(Transport):
     async def alive_keys(self, keyexpr: str, timeout: float) -> list[str]:
         self._check_open()
         return await self.inner.alive_keys(keyexpr, timeout)
+
+    def reaches_anyone(self) -> bool | None:
+        return self.inner.reaches_anyone()
 
     def _shutdown(self) -> None:
         self.inner.close()

@@ -135,6 +135,12 @@ class ZenohTransport(Transport):
         """The session's Zenoh id (hexadecimal)."""
         return str(self._session.zid())
 
+    def reaches_anyone(self) -> bool | None:
+        if self.closed:
+            return None
+        info = self._session.info
+        return bool(info.peers_zid() or info.routers_zid())
+
     def put(self, key: str, payload: bytes, stream: str) -> None:
         publisher = self._publishers.get((key, stream))
         if publisher is None:

@@ -59,6 +59,11 @@ def _refused(result: subprocess.CompletedProcess, says: str) -> None:
         (["router", "--listen", "tcp/127.0.0.1:notaport"], "endpoint tcp/127.0.0.1:notaport: expected"),
         (["agent", "--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1"], "expected tcp/HOST:PORT"),
         (["agent", "--id", "0", "--run", "r", "-e", "tcp/127.0.0.1:0"], "port 0 is not one to connect to"),
+        (
+            ["agent", "--id", "0", "--run", "r", "--mode", "client", "-e", "tpc/127.0.0.1:7447"],
+            "connect endpoint tpc/127.0.0.1:7447: 'tpc' is not a Zenoh protocol (tcp, udp,",
+        ),
+        (["world", *SMALL, "--run", "r", "--listen", "tpc/127.0.0.1:0"], "'tpc' is not a Zenoh protocol"),
         (["bench", "controller", "--sizes", "0"], "argument --sizes: must be at least 1, got 0"),
         (["bench", "swarm", "--robots", "3", "--ticks", "5"], "--ticks must be more than --warmup + 1 (11)"),
         (["launch", *SMALL, "--out", "unused", "--live", "99999"], "argument --live: must be at most 65535"),
@@ -266,3 +271,13 @@ def test_a_world_nobody_could_reach_says_so_when_its_swarm_does_not_join():
         port = probe.getsockname()[1]
     reachable = _nsb(*run, "--listen", f"tcp/127.0.0.1:{port}")
     assert reachable.returncode == 3 and "nothing could reach" not in reachable.stderr, reachable.stderr
+
+
+def test_an_agent_that_reaches_nobody_says_where_it_looked():
+    port = free_port()  # nobody listens there
+    argv = ["agent", "--id", "0", "--run", unique_run_id("alone"), "--connect", endpoint(port)]
+    alone = _nsb(*argv, "--startup-timeout", "2")
+    assert alone.returncode == 1 and "Traceback" not in alone.stderr, alone.stderr
+    assert "robot 0: no scenario on " in alone.stderr, alone.stderr
+    hint = f"reached no other (it connects to {endpoint(port)}): is the world listening there?"
+    assert hint in alone.stderr, alone.stderr

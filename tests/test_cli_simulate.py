@@ -82,6 +82,10 @@ def test_unstable_dt_needs_the_flag(tmp_path):
     )
     allowed = _nsb("simulate", str(path), "--out", str(tmp_path / "allowed"), "--allow-unstable-dt")
     assert allowed.returncode == 0, allowed.stderr
+    # A gain made unstable by --set is blamed on the --set, not on the file's dt.
+    gain = _nsb("simulate", "--case", "a", "--set", "controller.lambda_o=-25", "--out", str(tmp_path / "g"))
+    assert gain.returncode == 2 and "<overrides>: controller.lambda_o: Euler step unstable" in gain.stderr
+    assert "|lambda_o| dt = 2.5 >= 2 (use a smaller run.dt or gain, or --allow-unstable-dt)" in gain.stderr
 
 
 def test_simulate_needs_a_scenario_source(tmp_path):

@@ -480,7 +480,7 @@ def test_barycentre_task_drives_the_heard_mean_to_the_goal_and_blocks_lower_task
     [
         ({"stack": ("obstacle", "flocking")}, "unknown tasks"),
         ({"stack": ("goal", "goal")}, "at most once"),
-        ({"stack": ()}, "at most once"),
+        ({"stack": ()}, "at least one task"),
         ({"obstacle_mode": "closest"}, "obstacle_mode"),
         ({"pinv": "qr"}, "pinv must be"),
         ({"pinv_tolerance": 0.0}, "pinv_tolerance"),

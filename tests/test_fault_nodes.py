@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import re
 
 import msgpack
 import numpy as np
@@ -1031,6 +1032,7 @@ async def test_a_realtime_world_that_stalls_keeps_its_pace_after_instead_of_a_bu
     assert np.all(gaps[9:] > 0.5 * sc.dt), gaps  # no burst after the stall: every tick its period
     said = [r.getMessage() for r in caplog.records if "realtime clock was" in r.getMessage()]
     assert len(said) == 1 and said[0].startswith("tick "), said
+    assert re.search(r"clock was \d+\.\d ms behind, more than a tick", said[0]), said  # a stall of 0.6 s
 
 
 async def test_after_a_world_resumes_from_an_earlier_tick_no_robot_serves_a_pose_of_the_old_ticks(tmp_path):

@@ -219,7 +219,7 @@ def test_a_refused_grid_point_stops_the_sweep_before_any_run(tiny: Path, tmp_pat
     result = _nsb("sweep", str(tiny), "--param", "lambda_o=-1.5,-30", "--seeds", "2", "--out", str(out))
     assert result.returncode == 2
     assert "nsb-swarm sweep: grid point controller.lambda_o=-30: " in result.stderr
-    assert "run.dt: Euler step unstable: |lambda_o| dt = 3 >= 2" in result.stderr
+    assert "controller.lambda_o: Euler step unstable: |lambda_o| dt = 3 >= 2" in result.stderr
     assert "sweep (runs)" not in result.stderr and not out.exists()
 
 

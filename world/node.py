@@ -213,6 +213,11 @@ class WorldResult:
     clock_slipped_s: float = 0.0
 
 
+def _duration(seconds: float) -> str:
+    """``seconds`` for a log line: in milliseconds below a second (a tick of a fast clock is a few)."""
+    return f"{seconds * 1e3:.1f} ms" if seconds < 1.0 else f"{seconds:.2f} s"
+
+
 class WorldNode:
     """The world on the network; ``await run()`` plays the scenario and returns the recorded run."""
 
@@ -649,9 +654,11 @@ class WorldNode:
         self.clock_slipped_s += late_s
         self.clock_slips += 1
         if self.clock_slips <= LOGGED_AT_MOST:
+            more = "; further slips are counted, not logged" if self.clock_slips == LOGGED_AT_MOST else ""
             self._warn(
-                f"tick {self.tick}: the realtime clock was {late_s:.2f} s behind (the world stopped or "
-                "starved): it goes on at its pace from here, the lost time not played"
+                f"tick {self.tick}: the realtime clock was {_duration(late_s)} behind, more than a tick "
+                "(the world was stopped or starved of processor, or cannot keep this rate): it goes on at "
+                f"its pace from here, the lost time not played{more}"
             )
 
     def _count_misses(self, robots: np.ndarray) -> None:

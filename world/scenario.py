@@ -531,6 +531,17 @@ def unstable_gains(params: ControllerParams, dt: float) -> list[str]:
     ]
 
 
+def _unstable_key(src: _Source, params: ControllerParams, dt: float) -> str:
+    """The key an unstable step is blamed on: ``run.dt``, unless only an unstable gain was overridden
+    (``--set controller.lambda_o=-25`` on a file whose dt was fine)."""
+    if "run.dt" not in src.overridden:
+        for task in params.stack:
+            gain = _TASK_GAINS.get(task)
+            if gain and abs(getattr(params, gain)) * dt >= 2 and f"controller.{gain}" in src.overridden:
+                return f"controller.{gain}"
+    return "run.dt"
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Seeded generation: rejection sampling, bounded tries per object.
 
@@ -817,9 +828,9 @@ def _build(src: _Source, allow_unstable_dt: bool) -> Scenario:
     unstable = unstable_gains(params, dt)
     if unstable and not allow_unstable_dt:
         raise src.error(
-            "run.dt",
-            f"Euler step unstable: {', '.join(unstable)} >= 2 (use a smaller dt, or "
-            "allow_unstable_dt / --allow-unstable-dt)",
+            _unstable_key(src, params, dt),
+            f"Euler step unstable: {', '.join(unstable)} >= 2 (use a smaller run.dt or gain, or "
+            "--allow-unstable-dt)",
         )
     obstacle_rng, goal_rng, robot_rng = np.random.default_rng(seed).spawn(3)
     tries = src.get("obstacles.max_tries", "int", 2000)
