@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,9 @@ def validate_params(params: ControllerParams) -> None:
         raise ValueError(f"obstacle_mode must be one of {OBSTACLE_MODES}, got {params.obstacle_mode!r}")
     if params.pinv not in PINV_MODES:
         raise ValueError(f"pinv must be one of {PINV_MODES}, got {params.pinv!r}")
+    for name in ("lambda_o", "lambda_g", "lambda_c", "lambda_b"):
+        if not math.isfinite(getattr(params, name)):
+            raise ValueError(f"{name} must be a finite number, got {getattr(params, name)}")
     if not 0.0 < params.pinv_tolerance < 1.0:
         raise ValueError(f"pinv_tolerance must be in (0, 1), got {params.pinv_tolerance}")
     if not params.dls_damping > 0.0:

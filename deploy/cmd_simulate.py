@@ -87,6 +87,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def simulate_summary(m: dict[str, Any], out: str) -> str:
+    """The lines ``simulate`` (and a world that wrote its run) print of a run's ``metrics.json`` ``m``,
+    written to the run directory ``out``."""
     goal, hits = m["goal"], m["collisions"]
     within = "yes" if goal["converged"] else "no"
     reached = ""

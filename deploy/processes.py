@@ -24,9 +24,16 @@ import time
 from collections.abc import Callable, Coroutine
 from importlib.util import find_spec
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nsb_swarm.protocol.keys import Keys
+
+if TYPE_CHECKING:  # the heavy modules load in the child that runs them, not at the command line's parse
+    import zenoh
+
+    from nsb_swarm.agent.node import AgentOptions, RobotFaults
+    from nsb_swarm.world.node import WorldFaults, WorldOptions, WorldResult
+    from nsb_swarm.world.scenario import Scenario
 
 _LOG = logging.getLogger("nsb_swarm")
 
@@ -82,7 +89,13 @@ def _open_transport(config, qos_mode: str, robot_id: int | None = None, fault_se
     return FaultyTransport(transport, robot_id, np.random.default_rng(entropy))
 
 
-def run_agent(config, keys: Keys, options, faults=None, event_loop: str = DEFAULT_EVENT_LOOP) -> int:
+def run_agent(
+    config: zenoh.Config,
+    keys: Keys,
+    options: AgentOptions,
+    faults: RobotFaults | None = None,
+    event_loop: str = DEFAULT_EVENT_LOOP,
+) -> int:
     """Run one robot until the world stops it, a signal arrives or it fails; returns the exit code.
 
     Args:
@@ -223,13 +236,13 @@ def _copy_log(entry, recorder) -> None:
 
 
 def run_world(
-    config,
+    config: zenoh.Config,
     keys: Keys,
-    scenario,
-    options,
+    scenario: Scenario,
+    options: WorldOptions,
     out_dir: Path | None,
     live_port: int | None = None,
-    faults=None,
+    faults: WorldFaults | None = None,
     tick_file: Path | None = None,
     resume: bool = False,
     event_loop: str = DEFAULT_EVENT_LOOP,
@@ -347,7 +360,7 @@ def _sinks(
     return sinks
 
 
-def write_world_result(result, out_dir: Path, ages: dict) -> dict:
+def write_world_result(result: WorldResult, out_dir: Path, ages: dict) -> dict:
     """The run directory (same layout as ``simulate``) plus ``world.json`` with the network's figures,
     ``ages`` being the run's ``world.metrics.staleness``."""
     from nsb_swarm.world.rundir import write_run
@@ -380,7 +393,7 @@ def write_world_result(result, out_dir: Path, ages: dict) -> dict:
     return metrics
 
 
-def world_summary(result) -> str:
+def world_summary(result: WorldResult) -> str:
     """The world's line under ``simulate``'s summary: its rate, deadline misses, how many ticks had no
     live robot, and why it ended."""
     empty = int((result.run.extras["live"].sum(axis=1) == 0).sum()) if result.run.steps else 0
@@ -495,7 +508,7 @@ def _unreachable(config) -> bool:
     return all(endpoint_port(e) == 0 for e in session_endpoints(config, "listen"))
 
 
-def run_router(config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:
+def run_router(config: zenoh.Config, event_loop: str = DEFAULT_EVENT_LOOP, quiet: bool = False) -> int:
     """A Zenoh session in router mode that serves until SIGTERM or SIGINT, on ``event_loop``
     (one of ``EVENT_LOOPS``); it says where it listens unless ``quiet``."""
     from nsb_swarm.protocol.zenoh_transport import open_session

@@ -272,10 +272,10 @@ def interaction_reach(controller: dict[str, Any], arena_size: list[float]) -> fl
     if "swarm" in stack and stack.index("swarm") < len(stack) - 1:
         return math.inf
     support = mu_support(controller["mu"])
-    if not support < math.hypot(*arena_size):
-        return math.inf
     if "collision" in stack:
         support = max(support, float(controller["d_c"]))
+    if not support < math.hypot(*arena_size):
+        return math.inf
     return support + 1.0
 
 

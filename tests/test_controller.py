@@ -159,7 +159,9 @@ def stack_name(stack: tuple[str, ...]) -> str:
     seed=st.integers(0, 2**32 - 1),
     n=st.integers(1, 14),
     k=st.integers(0, 5),
-    stack=st.permutations(TASK_NAMES).flatmap(lambda p: st.integers(1, 5).map(lambda m: tuple(p[:m]))),
+    stack=st.permutations(TASK_NAMES).flatmap(
+        lambda p: st.integers(1, len(TASK_NAMES)).map(lambda m: tuple(p[:m]))
+    ),
     mu=st.sampled_from(sorted(MUS)),
     pinv=st.sampled_from(["svd", "dls"]),
     obstacle_mode=st.sampled_from(["nearest", "all"]),
@@ -509,3 +511,13 @@ def test_mismatched_obstacle_inputs_are_rejected() -> None:
 def test_presets_and_defaults_are_valid() -> None:
     for stack, pinv in itertools.product(PRESETS.values(), ["svd", "dls"]):
         validate_params(ControllerParams(stack=stack, pinv=pinv))
+
+
+def test_every_task_name_has_its_task_and_every_gain_its_stability_check() -> None:
+    """The names a stack may use, the task library and the Euler-stability check's gains are three
+    tables; a task added to one and not the others would be refused, crash, or go unchecked."""
+    from nsb_swarm.world.scenario import _TASK_GAINS
+
+    assert set(tasks.TASKS) == set(TASK_NAMES)
+    assert set(_TASK_GAINS) == set(TASK_NAMES) - {"swarm"}  # the swarm task's gain is mu's, unbounded
+    assert all(hasattr(ControllerParams(), gain) for gain in _TASK_GAINS.values())

@@ -59,6 +59,7 @@ from nsb_swarm.protocol.messages import (
     SensedState,
     decode,
     encode,
+    encode_scenario,
     plausible,
 )
 from nsb_swarm.protocol.transport import TransportWrapper
@@ -1098,3 +1099,19 @@ async def test_a_stalled_robot_misses_the_deadline_alone_when_the_pose_deadline_
         assert set(by_robot) == {2}, by_robot
     else:  # the others' waits end with the world's: they miss the tick with the stalled robot
         assert set(by_robot) > {2}, by_robot
+
+
+async def test_a_robot_offered_a_scenario_it_cannot_run_keeps_asking_and_never_crashes(caplog):
+    """A foreign world's scenario that decodes but names an unknown task: the robot refuses it (it used
+    to take it and die of a ValueError in the controller at its first command), keeps asking, and
+    ends at its startup timeout saying there was no scenario."""
+    bus = MemoryBus()
+    bad = scenario().to_dict()
+    bad["controller"]["stack"] = ["goal", "nope"]
+    with MemoryTransport(bus) as world, MemoryTransport(bus) as transport:
+        world.serve(KEYS.scenario, lambda: encode_scenario(bad))
+        node = RobotNode(transport, KEYS, AgentOptions(0, startup_timeout_s=0.3))
+        with caplog.at_level("WARNING", logger="nsb_swarm.agent"), pytest.raises(TimeoutError):
+            await node.run()
+    said = [r.getMessage() for r in caplog.records if "unusable scenario reply" in r.getMessage()]
+    assert said and "controller.stack: unknown tasks ['nope']" in said[0], said

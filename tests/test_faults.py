@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -172,15 +174,17 @@ def test_keys_name_their_robot_and_stream():
     ]
 
 
-def test_composition_order_is_documented():
-    assert [spec.__name__ for spec in COMPOSITION_ORDER] == [
-        "PartitionSpec",
-        "DropSpec",
-        "CorruptSpec",
-        "DuplicateSpec",
-        "ReorderSpec",
-        "DelaySpec",
-    ]
+def test_composition_order_is_the_one_documented():
+    """docs/FAULTS.md and the fault layer's docstring both spell the order out."""
+    from nsb_swarm.protocol import faults
+
+    order = [spec.__name__.removesuffix("Spec").lower() for spec in COMPOSITION_ORDER]
+    assert order == ["partition", "drop", "corrupt", "duplicate", "reorder", "delay"]
+    docs = (Path(__file__).parents[1] / "docs" / "FAULTS.md").read_text()
+    for text in (docs, faults.__doc__):
+        listed = re.search(r"within a kind:\s+([a-z,\s]+)\.", text)
+        assert listed, "the composition order is not spelt out"
+        assert [word.strip() for word in listed.group(1).split(",")] == order
 
 
 # --- drop and determinism ------------------------------------------------------------------------------

@@ -402,6 +402,41 @@ def test_from_dict_refuses_missing_keys():
         Scenario.from_dict(d)
 
 
+@pytest.mark.parametrize(
+    ("table", "key", "value", "says"),
+    [
+        ("controller", "stack", ["goal", "nope"], "<dict>: controller.stack: unknown tasks ['nope']"),
+        ("controller", "lambda_o", float("nan"), "<dict>: controller.lambda_o: lambda_o must be a finite"),
+        ("controller", "extra", 1.0, "not a scenario: ControllerParams.__init__() got an unexpected keyword"),
+        ("run", "dt", -0.1, "<dict>: run.dt: must be a positive number, got -0.1"),
+        ("run", "dt", 0.0, "<dict>: run.dt: must be a positive number"),
+        ("run", "horizon", 0.01, "<dict>: run.horizon: holds no step"),
+        ("run", "horizon", "abc", "not a scenario: could not convert string to float"),
+        ("robots", "positions", [], "<dict>: robots.positions: 1 to 10000 finite points"),
+        ("robots", "positions", [[0.0, float("inf")]], "<dict>: robots.positions"),
+        ("obstacles", "radii", [1.0], "<dict>: obstacles.radii: one radius per obstacle centre"),
+        ("goal", "position", [1.0, 2.0, 3.0], "<dict>: goal.position: must be one finite point"),
+    ],
+)
+def test_from_dict_refuses_what_could_not_be_run_naming_the_key(table, key, value, says):
+    """A scenario received over the network is checked as a file is: a robot given one it cannot run
+    used to take it and fail in the controller at its first command."""
+    d = load_case("a").to_dict()
+    d[table][key] = value
+    with pytest.raises(ScenarioError) as refused:
+        Scenario.from_dict(d)
+    assert says in str(refused.value)
+
+
+def test_from_dict_names_an_unknown_mu_kind():
+    d = load_case("a").to_dict()
+    d["controller"]["mu"]["kind"] = "gauss"
+    with pytest.raises(
+        ScenarioError, match=r"controller\.mu\.kind: unknown mu kind 'gauss'; known: \['fuzzy'"
+    ):
+        Scenario.from_dict(d)
+
+
 def test_sensed_uses_distance_to_the_surface(tmp_path):
     s = _exotic(tmp_path)  # sensing range 40 m
     centre, radius = s.obstacle_centres[0], s.obstacle_radii[0]

@@ -212,11 +212,20 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Scenario:
-        """Rebuild a Scenario from ``to_dict()`` output (for example received over the network).
+        """Rebuild a Scenario from ``to_dict()`` output (for example received over the network), checked
+        as far as running it needs: a scenario a file would be refused for is refused here too, rather
+        than failing in the controller at the first tick.
 
         Raises:
-            ScenarioError: a missing key or a format version this code does not read.
+            ScenarioError: a missing or unknown key, a format version this code does not read, or a
+                value that cannot be run (the step, the horizon, the robots, the controller's fields).
         """
+        scenario = cls._from_fields(d)
+        _check_runnable(scenario)
+        return scenario
+
+    @classmethod
+    def _from_fields(cls, d: Mapping[str, Any]) -> Scenario:
         try:
             if d["format"] != DICT_FORMAT:
                 raise ScenarioError(
@@ -243,6 +252,30 @@ class Scenario:
             )
         except KeyError as missing:
             raise ScenarioError("<dict>", str(missing.args[0]), None, "missing key") from None
+        except ScenarioError:
+            raise
+        except (TypeError, ValueError) as error:  # a value of the wrong type or shape, a field unknown
+            raise ScenarioError("<dict>", None, None, f"not a scenario: {error}") from None
+
+
+def _check_runnable(s: Scenario) -> None:
+    """Refuse a rebuilt scenario that a robot or a world could not run, saying which key."""
+    if not (math.isfinite(s.dt) and s.dt > 0):
+        raise ScenarioError("<dict>", "run.dt", None, f"must be a positive number, got {s.dt}")
+    if not (math.isfinite(s.horizon) and s.steps >= 1):
+        raise ScenarioError("<dict>", "run.horizon", None, f"holds no step of {s.dt} s: {s.horizon}")
+    if not 1 <= s.n_robots <= MAX_ROBOTS or not np.isfinite(s.initial_positions).all():
+        raise ScenarioError("<dict>", "robots.positions", None, f"1 to {MAX_ROBOTS} finite points")
+    if s.obstacle_radii.shape != s.obstacle_centres.shape[:1]:
+        raise ScenarioError("<dict>", "obstacles.radii", None, "one radius per obstacle centre")
+    if not (np.isfinite(s.obstacle_centres).all() and np.isfinite(s.d_o).all()):
+        raise ScenarioError("<dict>", "obstacles", None, "centres, radii and margin must be finite")
+    if s.goal.shape != (2,) or not np.isfinite(s.goal).all():
+        raise ScenarioError("<dict>", "goal.position", None, "must be one finite point")
+    try:
+        validate_params(s.params)
+    except ValueError as error:
+        raise ScenarioError("<dict>", _params_key(str(error)), None, str(error)) from None
 
 
 def params_to_dict(params: ControllerParams) -> dict[str, Any]:
@@ -256,7 +289,12 @@ def params_to_dict(params: ControllerParams) -> dict[str, Any]:
 def params_from_dict(d: Mapping[str, Any]) -> ControllerParams:
     """Inverse of ``params_to_dict``."""
     mu_fields = dict(d["mu"])
-    mu_type = _MU_KINDS[mu_fields.pop("kind")]
+    kind = mu_fields.pop("kind")
+    if kind not in _MU_KINDS:
+        raise ScenarioError(
+            "<dict>", "controller.mu.kind", None, f"unknown mu kind {kind!r}; known: {list(_MU_KINDS)}"
+        )
+    mu_type = _MU_KINDS[kind]
     mu = mu_type(**{k: tuple(v) if isinstance(v, list) else v for k, v in mu_fields.items()})
     rest = {k: v for k, v in d.items() if k not in ("mu", "stack")}
     return ControllerParams(stack=tuple(d["stack"]), mu=mu, **rest)
