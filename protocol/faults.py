@@ -52,6 +52,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from nsb_swarm.protocol.codec import peek_map
 from nsb_swarm.protocol.config import STREAMS
 from nsb_swarm.protocol.transport import Handle, LivelinessEvent, Sample, Transport, TransportWrapper
 
@@ -413,17 +414,30 @@ class _Stage:
 class _Partition(_Stage):
     RANK = 0
 
-    def __init__(self, *args: Any, own: int | None) -> None:
+    def __init__(self, *args: Any, own: int | None, until_tick: int | None) -> None:
         super().__init__(*args)
         self.own = own
+        self.until_tick = until_tick
 
     def apply(self, item: _Item) -> list[_Item]:
         # The other end is the robot in the key, or the world when the key names none or this very robot.
         peer = robot_in_key(item.lane[-1])
-        if self.spec.cuts(self.own, None if peer == self.own else peer):
-            self.count(item, "dropped")
-            return []
-        return [item]
+        peer = None if peer == self.own else peer
+        if not self.spec.cuts(self.own, peer) or (peer is None and self._past_the_window(item)):
+            return [item]
+        self.count(item, "dropped")
+        return []
+
+    def _past_the_window(self, item: _Item) -> bool:
+        """Whether ``item`` comes from the world for a tick after this partition's window. The world is
+        the run's clock: a robot cut off from it gets no tick to switch its faults by, and would keep
+        its side of the cut for ever; the world's first message past the window, sent once the world
+        has healed its own side, heals this one (the robot switches its faults by that tick)."""
+        if self.until_tick is None or item.lane[0] != "in":
+            return False
+        fields = peek_map(item.payload)
+        tick = None if fields is None else fields.get("tick")
+        return type(tick) is int and tick >= self.until_tick
 
 
 class _Drop(_Stage):
@@ -641,8 +655,9 @@ class FaultyTransport(TransportWrapper):
 
     # --- switching faults ---
 
-    def activate(self, fault_id: str, spec: FaultSpec) -> None:
-        """Switch ``spec`` on under ``fault_id``.
+    def activate(self, fault_id: str, spec: FaultSpec, until_tick: int | None = None) -> None:
+        """Switch ``spec`` on under ``fault_id``; ``until_tick``: a partition's first tick after its window,
+        from which on the world's messages pass (None: until it is switched off).
 
         Raises:
             ValueError: ``fault_id`` is already active.
@@ -653,7 +668,7 @@ class FaultyTransport(TransportWrapper):
         with self._lock:
             if any(stage.fault_id == fault_id for stage in self._stages):
                 raise ValueError(f"fault {fault_id!r} is already active")
-            stage = self._new_stage(fault_id, spec)
+            stage = self._new_stage(fault_id, spec, until_tick)
             hidden = self._hidden_tokens()
             self._stages = sorted([*self._stages, stage], key=lambda s: s.order)
             events = self._visibility_changes(hidden)
@@ -693,10 +708,10 @@ class FaultyTransport(TransportWrapper):
                         total[name] += counts[name]
         return out
 
-    def _new_stage(self, fault_id: str, spec: FaultSpec) -> _Stage:
+    def _new_stage(self, fault_id: str, spec: FaultSpec, until_tick: int | None) -> _Stage:
         args = (fault_id, spec, self._rng.spawn(1)[0], next(self._activations))
         if isinstance(spec, PartitionSpec):
-            return _Partition(*args, own=self.robot_id)
+            return _Partition(*args, own=self.robot_id, until_tick=until_tick)
         if isinstance(spec, ReorderSpec):
             return _Reorder(*args, on_timeout=self._hold_timer)
         return _STAGES[type(spec)](*args)
@@ -950,7 +965,8 @@ class ScheduledFaults:
         for event in self.events:
             wanted = is_active(event, tick, self.dt)
             if wanted and event.fault_id not in self._on:
-                self.transport.activate(event.fault_id, event.params)
+                until = None if event.end_s is None else first_tick(event.end_s, self.dt)
+                self.transport.activate(event.fault_id, event.params, until)
                 self._on.add(event.fault_id)
                 started.append(event)
             elif not wanted and event.fault_id in self._on:

@@ -537,6 +537,31 @@ async def test_a_partition_keeps_the_halves_apart_without_deadline_misses_then_h
         assert counters["fault.0-partition.pose.dropped"] > 0
 
 
+async def test_a_partition_that_cuts_robots_off_from_the_world_heals_for_them_too():
+    """Robots switch their faults by the world's ticks; the half cut off from the world gets none and
+    used to keep its side of the cut for ever (missing every deadline after the heal, then giving up
+    on a world 'gone'). The world's first state past the window heals their side."""
+    sc = scenario(horizon=4.0)
+    split = PartitionSpec(groups=[[0, 1], [2, 3]], world_group=0)
+    harness = Harness(sc, [event("partition", 1.0, 1.5, range(ROBOTS), split)])
+    result = await asyncio.wait_for(harness.play(), timeout=30)
+    live, missed = result.run.extras["live"], result.run.extras["deadline_miss"]
+    assert not live[12:15, 2:].any() and live[12:15, :2].all()  # cut off from the world in the window
+    assert live[20:].all() and not missed[20:].any(), np.flatnonzero(missed.any(axis=1))  # back, answering
+    # before the run's end, where everyone leaves; to robots 2 and 3 the world has gone and come back
+    left_and_back = [(e["robot"], e["event"], e["tick"]) for e in result.membership if e["tick"] < sc.steps]
+    assert [e for e in left_and_back if e[0] >= 2] == [
+        (2, "joined", 0),
+        (3, "joined", 0),
+        (2, "left", 10),
+        (3, "left", 10),
+        (2, "joined", 15),
+        (3, "joined", 15),
+    ]
+    assert all(harness.robots[i].counts["world_returns"] == 1 for i in (2, 3))
+    assert all(node.stop_reason.startswith("stopped by the world") for node in harness.robots.values())
+
+
 # --- sensing and actuation faults --------------------------------------------------------------------
 
 
