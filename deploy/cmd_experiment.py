@@ -133,15 +133,23 @@ def run_experiment_command(args: argparse.Namespace) -> int:
 
 def _recorded_settings(out: str) -> dict[str, Any]:
     """The settings (--jobs, supervision options) the runs in ``out`` were made with, as its report.json
-    says, so that a rebuilt report keeps them; empty without a readable report."""
+    says, so that a rebuilt report keeps them, with ``runs_made_by``: the code (git revision, package
+    versions) and machine that report's provenance gives, the rebuilt report's own being the rebuild's;
+    empty without a readable report."""
     import json
     from pathlib import Path
 
     try:
-        settings = json.loads((Path(out) / "report.json").read_text()).get("settings", {})
+        earlier = json.loads((Path(out) / "report.json").read_text())
+        settings, made = earlier.get("settings", {}), earlier.get("provenance", {})
     except (OSError, ValueError, AttributeError):
         return {}
-    return {k: v for k, v in settings.items() if k != "report_only"} if isinstance(settings, dict) else {}
+    if not isinstance(settings, dict) or not isinstance(made, dict):
+        return {}
+    kept = {k: v for k, v in settings.items() if k != "report_only"}
+    if "runs_made_by" not in kept:  # a report rebuilt before keeps the first one's
+        kept["runs_made_by"] = {k: made.get(k) for k in ("git", "versions", "machine")}
+    return kept
 
 
 def summary(report: dict[str, Any], out: str, elapsed_s: float) -> str:

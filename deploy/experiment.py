@@ -152,26 +152,34 @@ def seeds_in(out: Path) -> tuple[int, ...]:
 
 def check_runs_of(experiment: Experiment, out: Path, seeds: Sequence[int]) -> None:
     """Check that ``out`` holds the runs of ``experiment`` for ``seeds`` before a report is rebuilt from
-    them: each seed's directory is there, and its faulty run was given the schedule the experiment
-    gives that seed.
+    them: each seed's directory is there, its faulty run was given the schedule the experiment gives
+    that seed, and both its runs played the scenario the experiment gives it.
 
     Raises:
-        ValueError: a seed with no runs in ``out``, or a faulty run made of another schedule.
+        ValueError: a seed with no runs in ``out``, or a run made of another schedule or scenario.
     """
     from nsb_swarm.deploy.schedule import faults_to_json
+    from nsb_swarm.world.scenario import Scenario
 
     missing = [seed for seed in seeds if not seed_dir(out, seed).is_dir()]
     if missing:
         there = ", ".join(map(str, seeds_in(out))) if any(Path(out).glob("seed-*")) else "none"
         raise ValueError(f"no runs of seed(s) {missing} in {out} (seeds there: {there})")
     for seed in seeds:
+        scenario = experiment.load_scenario(seed)
         given = seed_dir(out, seed) / "faulty" / "faults.json"
-        expected = faults_to_json(experiment.events(experiment.load_scenario(seed)), seed)
-        if given.is_file() and given.read_text() != expected:
+        if given.is_file() and given.read_text() != faults_to_json(experiment.events(scenario), seed):
             raise ValueError(
                 f"{given} is not the schedule {experiment.file} gives seed {seed}: "
                 "were these runs made of another experiment file?"
             )
+        for kind in ("faulty", "control"):
+            played = seed_dir(out, seed) / kind / "scenario.json"
+            if played.is_file() and Scenario.from_dict(json.loads(played.read_text())) != scenario:
+                raise ValueError(
+                    f"{played} is not the scenario {experiment.file} gives seed {seed}: were these runs "
+                    "made of another experiment file, or has its scenario or overrides changed since?"
+                )
 
 
 def plan_runs(
@@ -441,13 +449,24 @@ def _await_robots(swarm: Swarm, grace_s: float) -> None:
         child.process.join(max(0.0, deadline - time.monotonic()))
 
 
-def _finish_nemesis(nemesis: Nemesis, reading: TickReading | None) -> None:
+def _finish_nemesis(nemesis: Nemesis, reading: TickReading | None) -> list[int]:
     """At the end of the run, end what is still in force (a pause, a drop rule: with no end, or one the run
-    did not reach), so that its counts are recorded; the other actions never reached stay in ``pending``."""
+    did not reach), so that its counts are recorded; the other actions never reached stay in ``pending``.
+    Returns the robots it continued (paused until now)."""
     ending = [a for a in nemesis.pending if a.verb in (CONT, HEAL)]
     nemesis.pending = [a for a in nemesis.pending if a not in ending]
     for action in ending:
         nemesis.apply(action, reading or TickReading(-1, float("nan"), time.time())).update(at_end=True)
+    return sorted({i for action in ending if action.verb == CONT for i in action.event.robot_ids})
+
+
+def _stop_robots(swarm: Swarm, robots: Sequence[int]) -> None:
+    """SIGTERM the ``robots`` still running (each exits as on any SIGTERM, its session closed)."""
+    for i in robots:
+        child = swarm.children.get(f"robot {i}")
+        if child is not None and child.process.is_alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.pid, signal.SIGTERM)
 
 
 def run_one(
@@ -512,9 +531,10 @@ def _launch_and_watch(
         where = f" in network namespace {namespace.plan.name}" if namespace else ""
         progress(f"{spec.label}: run {swarm.run_id}, world and {spec.n_robots} robots started{where}")
         outcome, watch = _supervise(swarm, nemesis, spec, tick_file, progress)
+        resumed = _finish_nemesis(nemesis, watch.last)
         if outcome == "ended":
+            _stop_robots(swarm, resumed)  # they slept through the world's stop: they would wait for it
             _await_robots(swarm, spec.options.robot_exit_s)
-        _finish_nemesis(nemesis, watch.last)
         code = swarm.children["world"].process.exitcode
         result = {
             "run_id": swarm.run_id,

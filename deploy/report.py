@@ -774,7 +774,8 @@ def _draw_curves(ax: Axes, panel: Panel | None, style: str, label: str) -> None:
 def _shade(ax: Axes, events: Sequence[FaultEvent], horizon: float) -> None:
     for i, event in enumerate(events):
         start, end = fault_window(event, horizon)
-        label = f"{event.fault} [{event.entry}]"
+        whom = "world" if event.world else ", ".join(map(str, event.robot_ids))
+        label = f"fault[{event.entry}] {event.fault} ({'robots ' if not event.world else ''}{whom})"
         colour = f"C{(i + 3) % 10}"
         if end > start:
             ax.axvspan(start, end, color=colour, alpha=0.15, label=label)

@@ -1182,7 +1182,7 @@ def _check_against_scenario(experiment: Experiment, lines: Mapping[str, int]) ->
     if clash is not None:
         first, second, why = clash
         entry = experiment.schedule.entries[second.entry]
-        ends = "on" if first.end_s is None else f"{first.end_s:g} s"
+        ends = "the end" if first.end_s is None else f"{first.end_s:g} s"
         raise ScheduleError(
             experiment.file,
             entry.line(_time_key(entry.at, "at")),

@@ -429,7 +429,8 @@ def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survi
     assert cli_main(["experiment", path, "--out", str(tmp_path / "out"), "--report-only"]) == 0
     rebuilt = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rebuilt["seeds"] == report["seeds"] and rebuilt["aggregate"] == report["aggregate"]
-    assert rebuilt["settings"] == {**report["settings"], "report_only": True}  # how the runs were made
+    made_by = {key: report["provenance"][key] for key in ("git", "versions", "machine")}
+    assert rebuilt["settings"] == {**report["settings"], "report_only": True, "runs_made_by": made_by}
     assert imread(tmp_path / "out" / "report.png").ndim == 3
     # Not from seeds that never ran, nor from the runs of another schedule: refused, the report kept.
     kept = (tmp_path / "out" / "report.json").read_bytes()
@@ -437,6 +438,12 @@ def test_a_crash_of_30_percent_is_applied_on_time_detected_at_once_and_the_survi
     assert cli_main(["experiment", path, "--out", out, "--report-only", "--seeds", "2"]) == 2
     other = write_experiment(tmp_path, "other", '[[fault]]\nat = 5.0\nfault = "crash"\ntargets = "30%"\n')
     assert cli_main(["experiment", other, "--out", out, "--report-only"]) == 2
+    # Nor with the scenario changed since (same schedule, another gain): its provenance would be wrong.
+    changed = tmp_path / "changed.toml"
+    changed.write_text(
+        Path(path).read_text().replace("overrides = { ", 'overrides = { "controller.lambda_g" = 0.1, ')
+    )
+    assert cli_main(["experiment", str(changed), "--out", out, "--report-only"]) == 2
     assert (tmp_path / "out" / "report.json").read_bytes() == kept
 
 
@@ -614,3 +621,20 @@ def test_the_summary_says_when_a_fault_was_never_applied():
     assert "faults never applied: 1, in 1/2 seed(s)" in summary(report, "out", 1.0)
     report["seeds"][0]["faults"]["not_applied"] = []
     assert "never applied" not in summary(report, "out", 1.0)
+
+
+@pytest.mark.network
+@pytest.mark.timeout(120)
+def test_a_pause_with_no_end_is_continued_as_the_world_ends_so_the_robot_exits_at_once(tmp_path):
+    """It used to be continued only after the robots' 10 s to exit on their own, which it could not use:
+    every such run lasted 10 s longer than its world."""
+    faults = '[[fault]]\nat = 1.0\nfault = "pause"\ntargets = [1]\n'
+    path = write_experiment(tmp_path, "open-pause", faults, horizon=3.0, expect="")
+    done = run_cli(path, tmp_path / "out", "--lease", "1.0")
+    assert done.returncode == 0, done.stderr
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    faulty = report["seeds"][0]["runs"]["faulty"]
+    world = json.loads((tmp_path / "out" / "seed-0" / "faulty" / "world.json").read_text())
+    assert faulty["status"] == "completed" and faulty["wall_s"] - world["wall_s"] < 6.0, (faulty, world)
+    (cont,) = [r for r in applied(report) if r["verb"] == "cont"]
+    assert cont["at_end"] and "error" not in cont, cont
