@@ -544,8 +544,10 @@ def _launch_and_watch(
             "nemesis": {"applied": nemesis.applied, "pending": [_pending(a) for a in nemesis.pending]},
             "clock": watch.clock,
         }
-    # After the swarm's stop: every child has been reaped.
+    # After the swarm's stop: every child has been reaped, a world stopped by it (stalled, timed out) too.
     result["exit_codes"] = {name: child.process.exitcode for name, child in swarm.children.items()}
+    if result["world_exit_code"] is None:
+        result["world_exit_code"] = result["exit_codes"]["world"]
     return result
 
 

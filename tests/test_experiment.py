@@ -582,6 +582,7 @@ def test_a_hung_run_is_stopped_and_reported_and_leaves_nothing_behind(tmp_path, 
     assert json.loads((spec.out / "runner.json").read_text())["status"] == hang
     assert lines[-1].startswith(f"seed 0 control: {hang} in")
     assert all(code is not None for code in record["exit_codes"].values())
+    assert record["world_exit_code"] == record["exit_codes"]["world"]  # the stopped world's, not null
 
 
 def test_a_report_rebuilt_alone_covers_the_seeds_whose_runs_are_there(tmp_path):
