@@ -110,3 +110,26 @@ def test_the_collision_task_widens_the_reach_to_its_distance():
 
 def test_a_mu_reaching_across_the_arena_lists_everyone():
     assert interaction_reach(_scenario(("obstacle", "goal", "swarm"), compact=False)) == math.inf
+
+
+def test_the_tasks_that_read_the_neighbours_are_those_interaction_reach_accounts_for():
+    """interaction_reach names the tasks whose command depends on other robots (the swarm task's mu
+    support, the collision task's d_c, the barycentre task's whole swarm). A new task that reads them
+    must be added there, or neighbourhoods would cut what it sees: this finds such a task by evaluating
+    every task alone with a neighbour near (inside d_c) and far (inside mu's support), heard and not."""
+    from nsb_swarm.agent.controller import robot_velocity
+    from nsb_swarm.agent.params import TASK_NAMES, ControllerParams
+
+    goal, obstacles, d_o = np.array([400.0, 400.0]), np.array([[60.0, 0.0]]), np.array([70.0])
+    reading = set()
+    for task in TASK_NAMES:
+        params = ControllerParams(stack=(task,))
+        for distance in (3.0, 50.0):
+            positions = np.array([[0.0, 0.0], [distance, 1.0]])
+            heard, alone = (
+                robot_velocity(0, positions, np.array(known), obstacles, d_o, goal, params).u
+                for known in ([True, True], [True, False])
+            )
+            if not np.array_equal(heard, alone):
+                reading.add(task)
+    assert reading == {"swarm", "collision", "barycentre"}
