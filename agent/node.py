@@ -84,6 +84,9 @@ class AgentOptions:
         robot_id: this robot's id, 0 <= id < N.
         mode: ``"lockstep"`` (wait for the neighbours' poses of each tick) or ``"realtime"``.
         pose_deadline_s: lockstep: the longest wait for the neighbours' poses of one tick, seconds.
+        first_pose_deadline_s: the same for the first tick of a world (tick 0, or its first after it
+            came back), in both modes, while the links between robots still form; never shorter than
+            ``pose_deadline_s``, seconds.
         retransmit_s: lockstep: while waiting, re-publish the own pose and ask for the missing
             neighbours' latched poses after a retry delay (``config.retry_delay``) of at least this
             long, seconds.
@@ -95,6 +98,7 @@ class AgentOptions:
     robot_id: int
     mode: str = "lockstep"
     pose_deadline_s: float = 1.0
+    first_pose_deadline_s: float = 10.0
     retransmit_s: float = 0.1
     startup_timeout_s: float = 30.0
     world_timeout_s: float = 30.0
@@ -627,7 +631,10 @@ class RobotNode:
         """Wait for the listed neighbours' tick-k poses, re-publishing ours and asking for theirs; robots
         whose tokens are gone are not waited for."""
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.options.pose_deadline_s
+        budget = self.options.pose_deadline_s
+        if self.done < 0:  # the first tick of this world
+            budget = max(budget, self.options.first_pose_deadline_s)
+        deadline = loop.time() + budget
         if asked:
             await self._ask_for_poses(asked)  # new subscriptions may have missed this tick's poses
         stalled, self.asked_again = 0, False

@@ -18,6 +18,7 @@ from nsb_swarm.deploy.launch import (
     DEFAULT_TIMING,
     PEER_MESH_MAX,
     TOPOLOGY_CHOICES,
+    pose_deadline_for,
 )
 from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
@@ -83,6 +84,15 @@ def add_parsers(subparsers: Any) -> None:
         help="lockstep: longest wait for the neighbours' poses of a tick, s (default "
         f"{DEFAULT_TIMING.pose_deadline_s:g}: keep it below the world's --deadline, "
         f"{DEFAULT_TIMING.deadline_s:g} by default, so that a robot answers in time when a neighbour stalls)",
+    )
+    agent.add_argument(
+        "--first-tick-pose-deadline",
+        type=positive_float,
+        default=10.0,
+        metavar="S",
+        help="the same for the first tick of a world, while the links between robots still form (lockstep "
+        "and realtime; never shorter than --pose-deadline), s (default 10: half the world's "
+        "--first-tick-deadline)",
     )
     agent.add_argument(
         "--startup-timeout",
@@ -329,6 +339,7 @@ def run_agent_command(args: argparse.Namespace) -> int:
         robot_id=args.id,
         mode=args.clock,
         pose_deadline_s=args.pose_deadline,
+        first_pose_deadline_s=args.first_tick_pose_deadline,
         retransmit_s=args.retransmit,
         startup_timeout_s=args.startup_timeout,
         world_timeout_s=args.world_timeout,
@@ -464,6 +475,7 @@ def run_launch_command(args: argparse.Namespace) -> int:
     ]
     agent_args = ["--clock", args.mode, "--retransmit", str(args.retransmit)]
     agent_args += ["--pose-deadline", str(args.pose_deadline)]
+    agent_args += ["--first-tick-pose-deadline", str(pose_deadline_for(args.first_tick_deadline))]
     if args.faults:
         world_args += ["--faults", args.faults]
         agent_args += ["--faults", args.faults]
@@ -526,7 +538,7 @@ def _unusable_launch(args: argparse.Namespace, n: int) -> str:
 
 def _fill_by_size(args: argparse.Namespace, n: int) -> None:
     """Resolve ``--topology auto`` and every timing flag left unset for a swarm of ``n`` robots."""
-    from nsb_swarm.deploy.launch import pose_deadline_for, timing_for, topology_for
+    from nsb_swarm.deploy.launch import timing_for, topology_for
 
     args.topology = topology_for(n, args.topology)
     timing = timing_for(n)

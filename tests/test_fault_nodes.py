@@ -1140,3 +1140,20 @@ async def test_a_robot_offered_a_scenario_it_cannot_run_keeps_asking_and_never_c
             await node.run()
     said = [r.getMessage() for r in caplog.records if "unusable scenario reply" in r.getMessage()]
     assert said and "controller.stack: unknown tasks ['nope']" in said[0], said
+
+
+@pytest.mark.parametrize("first_s", [1.0, 0.05])
+async def test_the_first_tick_waits_its_own_pose_deadline_while_the_links_form(first_s):
+    # Every pose of tick 0 takes 0.3 s to arrive (links still forming, say), against a pose deadline of
+    # 0.05 s: with the first tick's own deadline the robots still hear every neighbour in it.
+    slow = event("delay", 0.0, 0.1, range(ROBOTS), DelaySpec(mean_s=0.3, streams="pose"))
+    harness = Harness(scenario(horizon=1.0), [slow])
+    options = {i: {"pose_deadline_s": 0.05, "first_pose_deadline_s": first_s} for i in range(ROBOTS)}
+    result = await harness.play(None, options)
+    heard = result.run.extras["neighbours_heard"][0]
+    if first_s > 0.3:
+        assert np.all(heard == ROBOTS - 1) and np.array_equal(
+            result.run.positions, simulate(result.run.scenario).positions
+        )
+    else:  # at the usual deadline they give up on the poses still on their way
+        assert np.any(heard < ROBOTS - 1), heard
