@@ -48,8 +48,11 @@ def read(scene: Scene, params: ControllerParams, results: dict[str, TaskResult],
     goal_active = none if goal is None else goal.active
     independence = _independence(scene, params, obstacle, goal_active)
     singular = obstacle_active & goal_active & (independence < params.singular_tolerance)
-    stalled = goal_active & (np.sqrt(u.x * u.x + u.y * u.y) < params.stall_speed)
     sigma_g = scene.sigma_g
+    # Stalled: the goal task asks for at least stall_speed (|lambda_g| sigma_g), the robot moves slower.
+    # A robot at the goal, asked for less, is not stalled there.
+    pulled = abs(params.lambda_g) * sigma_g >= params.stall_speed
+    stalled = goal_active & pulled & (np.sqrt(u.x * u.x + u.y * u.y) < params.stall_speed)
     V = 0.5 * (_obstacle_error_sq(scene, params, obstacle_active) + sigma_g * sigma_g)
     return Readings(_nearest_error(scene), sigma_g, V, independence, singular, stalled)
 

@@ -86,7 +86,8 @@ class ControllerParams:
         dls_damping: damping factor k of damped least squares, J^T (J J^T + k^2 I)^-1.
         v_max: speed limit in m/s applied with the hierarchy preserved, or None for none (the paper).
         singular_tolerance: independence margin J_g N_o J_g^T below which a robot is reported singular.
-        stall_speed: speed in m/s below which a robot that has not reached the goal counts as stalled.
+        stall_speed: speed in m/s below which a robot counts as stalled while its goal task asks for more
+            (|lambda_g| sigma_g >= stall_speed: not at the goal).
     """
 
     stack: tuple[str, ...] = PRESETS["paper"]

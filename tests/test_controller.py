@@ -416,6 +416,18 @@ def test_a_robot_beside_an_obstacle_is_neither_singular_nor_stalled() -> None:
     assert out.independence[0] == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize(("distance", "stalled"), [(5.7e-4, False), (0.019, False), (0.021, True)])
+def test_a_robot_at_the_goal_is_not_stalled_only_one_held_short_of_it(distance, stalled) -> None:
+    """|u| < stall_speed (1e-3 m/s) alone flagged a lone robot within 2 cm of the goal (lambda_g = 0.05)
+    as stalled; stalled now also needs the goal task to ask for at least that speed. A robot held back
+    (here a command forced below it by v_max) further out still is."""
+    goal = np.array([100.0, 100.0])
+    positions = np.array([[100.0 - distance, 100.0]])
+    params = make_params("paper", v_max=1e-4)  # keeps every command below stall_speed
+    out = swarm_velocities(positions, np.zeros((0, 2)), np.zeros(0), goal, params)
+    assert bool(out.stalled[0]) is stalled
+
+
 def test_lyapunov_function_and_errors_by_hand() -> None:
     params = make_params("paper")
     positions = np.array([[0.0, 0.0], [100.0, 0.0]])
