@@ -35,7 +35,8 @@ CLAIMS = {
     "c": "some robots do not avoid the obstacles: a robot entering a safety zone is driven into the obstacle",
     "d": "the swarm does not converge: the distance to the goal grows roughly as exp(0.05 t)",
 }
-"""What the paper says about each case, in words."""
+"""The claim checked for each case, in words: the paper's, as our notes read it (b's deeper penetration,
+c's every entry driven in and d's rate exp(|lambda_g| t) are that reading, not the paper's words)."""
 
 CRITERIA = {
     "a": "in every seed: no robot ever inside an obstacle, every robot within the goal radius at the end",
