@@ -360,13 +360,16 @@ class Stats:
 
 
 def zenoh_config(connect: list[str], listen: list[str], lease_s: float) -> zenoh.Config:
-    """Peer mode, explicit endpoints, multicast scouting off (gossip stays on), short lease."""
+    """Peer mode, explicit endpoints, multicast scouting off (gossip stays on), short lease, no shared
+    memory."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
     config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("listen/endpoints", json.dumps(listen))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000)))
+    # Zenoh's shared memory would leave a segment in /dev/shm behind a process killed by a test.
+    config.insert_json5("transport/shared_memory/enabled", "false")
     return config
 
 

@@ -354,6 +354,8 @@ def zenoh_config(listen: list[str], lease_s: float) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(listen))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000)))
+    # Zenoh's shared memory would leave a segment in /dev/shm behind a process killed by a test.
+    config.insert_json5("transport/shared_memory/enabled", "false")
     return config
 
 
