@@ -813,6 +813,17 @@ async def crash_a_world(harness: Harness, path, crash_at: int, record_until: int
     await asyncio.sleep(0.05)
 
 
+async def resume_a_world(harness: Harness, recording, sinks=()):
+    """A new world that takes up ``recording`` and plays on with the harness's robots; its result, once
+    the robots have ended too."""
+    world = harness.world(sinks=sinks)
+    world.restore(recording)
+    result = await world.run()
+    world.transport.close()
+    await asyncio.gather(*harness.tasks.values())
+    return result
+
+
 async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchanged(tmp_path):
     sc = scenario(horizon=4.0)
     events = [event("drop", 1.0, 3.0, [], DropSpec(p=0.1, streams="command"), world=True)]
@@ -826,11 +837,7 @@ async def test_a_crashed_world_resumes_from_its_recording_and_the_run_is_unchang
     assert (tmp_path / "run.1.mcap").exists() and recording.ticks.tolist() == list(range(24))
     with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as again:
         copy_recording(recording, again)
-        second = harness.world(sinks=(again,))
-        second.restore(recording)
-        result = await second.run()
-        second.transport.close()
-    await asyncio.gather(*harness.tasks.values())
+        result = await resume_a_world(harness, recording, sinks=(again,))
 
     assert result.resumed_from == 24
     assert np.array_equal(result.run.positions, simulate(sc).positions)
@@ -1073,11 +1080,7 @@ async def test_after_a_world_resumes_from_an_earlier_tick_no_robot_serves_a_pose
 
     recording = resume_recording(tmp_path)
     assert recording.ticks.tolist() == list(range(20))
-    second = harness.world()
-    second.restore(recording)
-    result = await second.run()
-    second.transport.close()
-    await asyncio.gather(*harness.tasks.values())
+    result = await resume_a_world(harness, recording)
 
     assert result.resumed_from == 20
     assert np.array_equal(result.run.positions, simulate(sc).positions)
