@@ -9,6 +9,7 @@ import asyncio
 import json
 import math
 import re
+import time
 
 import msgpack
 import numpy as np
@@ -702,6 +703,27 @@ async def test_a_world_whose_robots_have_all_gone_keeps_the_usual_pace_and_a_res
         assert started[k + 1] - started[k] >= 0.99 * usual[k], f"tick {k} took no time"
     rejoined = np.flatnonzero(live[:, 0] & ~result.run.extras["deadline_miss"][:, 0])
     assert rejoined.size and rejoined.max() > back, "robot 0, started again, never commanded again"
+
+
+async def test_a_tick_that_outlasts_its_deadline_with_nothing_re_sent_does_not_teach_the_usual_tick():
+    """The world held up past a tick's deadline (a paused or starved process: here its loop blocked, and
+    the robots' commands, sent once it ran again, came at once) re-sent nothing: that tick is not a usual
+    one. Taught, it made the usual tick a fifth of the pause, and every later tick without robots that
+    long."""
+    harness = Harness(scenario(horizon=2.0))
+    blocked, pause_s = 5, 0.5
+    usual: dict[int, float] = {}
+
+    def nemesis(tick: int, t: float) -> None:
+        usual.setdefault(tick, world.usual_tick.period)
+        if tick == blocked and len(usual) == blocked + 1:
+            asyncio.get_running_loop().call_soon(time.sleep, pause_s)  # once the tick's wait has begun
+
+    options = WorldOptions(**{**WORLD.__dict__, "command_deadline_s": 0.3})
+    world = harness.world(options, tick_listeners=[nemesis])
+    await harness.play(world)
+    assert world.tick_started[blocked + 1] - world.tick_started[blocked] >= pause_s  # it did hold it up
+    assert 0.0 < usual[blocked + 1] < 0.05, usual  # 0.8 u + 0.2 x 0.5 s >= 0.1 s had it been taught
 
 
 async def test_a_robot_whose_id_is_not_in_the_run_says_so_and_the_run_goes_on():

@@ -732,8 +732,13 @@ class WorldNode:
             return  # stopped while the tick was under way: it is not played, and nobody missed it
         self._integrate(zero_order_hold=False)
         self._progress()
-        if not resent and awaited:  # the usual tick, so that re-sends start when a tick is late
-            self.usual_tick.learn(loop.time() - (deadline - budget))
+        taken = loop.time() - (deadline - budget)
+        if not resent and awaited and not waiting.any() and taken <= budget:
+            # The usual tick (so that re-sends start when a tick is late): a clean tick, its every
+            # command held within the deadline. One that outlasted the deadline with nothing re-sent was
+            # the world's own delay (a paused or starved process): taught, it would slow every later tick
+            # without robots to a crawl, as none of those teaches it back.
+            self.usual_tick.learn(taken)
 
     async def _realtime(self) -> None:
         if self.tick < self.scenario.steps and not self.stop_reason:
