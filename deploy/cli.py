@@ -30,9 +30,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    """Entry point of the console script; returns the process exit code (130 for a Ctrl-C that the
+    command did not handle itself: one line, not a traceback from wherever it struck)."""
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("nsb-swarm: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

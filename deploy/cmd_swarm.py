@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import sys
@@ -485,7 +486,12 @@ def run_launch_command(args: argparse.Namespace) -> int:
         world_args += ["--live", str(args.live)]
     started = time.monotonic()
     extra = ["--lease", str(args.lease), "--event-loop", args.event_loop]
-    with launch_manifest(Path(args.out)) as manifest, Swarm(args.run, args.topology, extra=extra) as swarm:
+    out = Path(args.out)
+    with (
+        StopSignals() as signals,
+        launch_manifest(out) as manifest,
+        Swarm(args.run, args.topology, extra) as swarm,
+    ):
         try:
             if args.topology == "router":
                 swarm.start_router()
@@ -494,15 +500,17 @@ def run_launch_command(args: argparse.Namespace) -> int:
             print(f"nsb-swarm launch: {error}", file=sys.stderr)
             return 1
         for i in range(scenario.n_robots):
+            if signals.received:  # stopped while starting: the rest would only be stopped in turn
+                break
             swarm.start_agent(i, agent_args)
         swarm.write_manifest(manifest)
-        if not args.quiet:
+        if not args.quiet and not signals.received:
             print(
                 f"launcher: run {swarm.run_id}: world and {scenario.n_robots} robots started in "
                 f"{time.monotonic() - started:.2f} s ({args.topology} topology, {args.mode})",
                 file=sys.stderr,
             )
-        code = _supervise(swarm, world)
+        code = _supervise(swarm, world, signals, out)
     if code == 0 and not args.quiet:
         print(f"launcher: run written to {args.out} in {time.monotonic() - started:.1f} s", file=sys.stderr)
     return code
@@ -553,16 +561,27 @@ def _fill_by_size(args: argparse.Namespace, n: int) -> None:
         args.pose_deadline = pose_deadline_for(args.deadline)
 
 
-class _TerminatedError(Exception):
-    """The launcher was sent SIGTERM (``kill``, a service manager, a container stopping)."""
+class StopSignals:
+    """SIGINT and SIGTERM as the launcher receives them, from before its first fork to its end: noted,
+    never raised, so that none is lost in the fork's code or a library's hook (where an exception is
+    swallowed, and the run went on to its end and exited 0); the launcher acts on them where it polls.
+    A context manager: the handlers before are put back on the way out."""
 
+    def __init__(self) -> None:
+        self.received: list[signal.Signals] = []
+        self._before: dict[signal.Signals, Any] = {}
 
-def _raise_terminated(signum: int, frame) -> None:
-    raise _TerminatedError
+    def __enter__(self) -> StopSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._before[sig] = signal.signal(sig, self._note)
+        return self
 
+    def __exit__(self, *exc_info) -> None:
+        for sig, handler in self._before.items():
+            signal.signal(sig, handler)
 
-def _signal_of(stop: BaseException) -> signal.Signals:
-    return signal.SIGTERM if isinstance(stop, _TerminatedError) else signal.SIGINT
+    def _note(self, signum: int, frame) -> None:
+        self.received.append(signal.Signals(signum))
 
 
 @contextlib.contextmanager
@@ -590,55 +609,50 @@ def _file_stamp(path: Path) -> tuple[int, int] | None:
     return (path.stat().st_mtime_ns, path.stat().st_size) if path.is_file() else None
 
 
-def _supervise(swarm, world) -> int:
+def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
     """Watch the children until the world ends, and return the launcher's exit code.
 
-    Ctrl-C (SIGINT) or SIGTERM lets the world write what it has, then stops all; the launcher exits once
-    they have, with 128 + the signal's number (the run written so far: a script must not take it for a
-    finished one). A second one kills every child at once (the run directory may then lack the world's
-    files), with the same code. A router that dies ends the run the same way (nothing can reach anything
-    any more and the launcher does not restart it; the robots, whom the world's stop cannot reach, are
-    stopped by the launcher), with 1. A world that dies leaves the robots nothing to do: they are
-    stopped at once, and the code is the world's (128 + S for a signal S).
+    Ctrl-C (SIGINT) or SIGTERM, even during start-up, lets the world write what it has, then stops all;
+    the launcher exits once they have, with 128 + the signal's number (the run written so far: a script
+    must not take it for a finished one), or 0 if the world had finished the run all the same. It waits
+    for the world as long as the world takes to write; a second signal kills every child at once (the
+    run directory may then lack the world's files), with the same code. A router that dies ends the run
+    the same way (nothing can reach anything any more and the launcher does not restart it; the robots,
+    whom the world's stop cannot reach, are stopped by the launcher), with 1. A world that dies leaves
+    the robots nothing to do: they are stopped at once, and the code is the world's (128 + S for a
+    signal S).
     """
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     stopped_by, router_lost = None, False
-    try:
-        try:
-            while world.process.is_alive():
-                ended = swarm.report_deaths()
-                if not router_lost and any(child.name == "router" for child in ended):
-                    router_lost = True
-                    _say("launcher: the router is gone and nothing can reach anything: stopping the run")
-                    with contextlib.suppress(ProcessLookupError):
-                        os.kill(world.pid, signal.SIGTERM)
-                world.process.join(0.2)
-        except (KeyboardInterrupt, _TerminatedError) as stop:
-            stopped_by = _signal_of(stop)
+    while world.process.is_alive():
+        ended = swarm.report_deaths()
+        if not router_lost and any(child.name == "router" for child in ended):
+            router_lost = True
+            _say("launcher: the router is gone and nothing can reach anything: stopping the run")
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(world.pid, signal.SIGTERM)
+        if signals.received and stopped_by is None:
+            stopped_by = signals.received[0]
             _say(f"launcher: {stopped_by.name}, stopping the swarm (once more to kill it at once)")
             # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher
             # alone only the launcher: pass it on, so that the world writes the run so far and stops the
             # robots.
             with contextlib.suppress(ProcessLookupError):
                 os.kill(world.pid, stopped_by)
-            world.process.join(30.0)
-    except (KeyboardInterrupt, _TerminatedError) as again:
-        signum = _signal_of(again)
-        for sig in (signal.SIGINT, signal.SIGTERM):  # a third one must not interrupt the killing
-            signal.signal(sig, signal.SIG_IGN)
-        _say(f"launcher: {signum.name} again, killing the swarm; the run directory may be incomplete")
-        swarm.stop(grace_s=0.0)
-        return 128 + signum
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+        if len(signals.received) > 1:
+            return _kill_swarm(swarm, signals.received[1])
+        world.process.join(0.2)
     swarm.report_deaths()
-    code = world.process.exitcode  # None only if a signalled world did not end within 30 s
+    code = world.process.exitcode
     if router_lost:
         swarm.stop()  # the world's stop could not reach them
     elif code != 0 and stopped_by is None:
         _say("launcher: the world is gone: stopping the robots")
         swarm.stop()
-    _await_robots(swarm)
+    if not _robots_exit(swarm, signals):
+        return _kill_swarm(swarm, signals.received[1])
+    if stopped_by is not None and code == 0 and _finished(out):
+        _say(f"launcher: the run had finished before the {stopped_by.name} came: it is complete")
+        return 0
     if stopped_by is not None or router_lost:
         if code == 0:
             _say("launcher: the run so far is written")
@@ -646,14 +660,42 @@ def _supervise(swarm, world) -> int:
     return 128 - code if code < 0 else code  # a world killed by signal S: 128 + S, as a shell says
 
 
-def _await_robots(swarm, timeout_s: float = 10.0) -> None:
-    """Give the robots ``timeout_s`` to exit on their own (the world has told them to stop), reporting
-    those that fail."""
+def _kill_swarm(swarm, signum: signal.Signals) -> int:
+    """The second signal: kill every child at once; the launcher's exit code."""
+    _say(f"launcher: {signum.name} again, killing the swarm; the run directory may be incomplete")
+    swarm.stop(grace_s=0.0)
+    return 128 + signum
+
+
+ROBOTS_EXIT_S = 2.0
+"""How long the robots have, once the world has ended, to exit on their own, s: the world has stopped
+them and waited for their tokens to go. A robot still running then never heard the stop (it was still
+starting, or the world went first): it is sent SIGTERM, on which it exits as cleanly."""
+
+
+def _robots_exit(swarm, signals: StopSignals) -> bool:
+    """Wait ``ROBOTS_EXIT_S`` for the robots to exit on their own, then stop the rest; False if a second
+    signal came meanwhile (the caller kills them all)."""
     robots = [c for c in swarm.children.values() if c.name.startswith("robot")]
-    deadline = time.monotonic() + timeout_s
-    for child in robots:
-        child.process.join(max(0.0, deadline - time.monotonic()))
+    deadline = time.monotonic() + ROBOTS_EXIT_S
+    while any(c.process.is_alive() for c in robots) and time.monotonic() < deadline:
+        if len(signals.received) > 1:
+            return False
+        time.sleep(0.05)
+    left = [c.name.removeprefix("robot ") for c in robots if c.process.is_alive()]
+    if left:
+        _say(f"launcher: robot(s) {', '.join(left)} had not heard the world's stop: stopping them")
+        swarm.stop()
     swarm.report_deaths()
+    return True
+
+
+def _finished(out: Path) -> bool:
+    """Whether the world.json in ``out`` says the run reached its horizon."""
+    try:
+        return json.loads((out / "world.json").read_text()).get("stop_reason") == "horizon reached"
+    except (OSError, ValueError):
+        return False
 
 
 def _say(text: str) -> None:

@@ -150,9 +150,22 @@ def name_process(name: str) -> None:
             ctypes.CDLL(None).prctl(PR_SET_NAME, f"nsb-{name}".replace(" ", "-").encode()[:15])
 
 
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+"""The signals that stop a process started here; blocked while it is forked (``Swarm.start_target``)."""
+
+
 def _orphan_free(parent_pid: int, name: str, target, args: tuple) -> None:
-    die_with_parent(parent_pid)
-    name_process(name)
+    try:
+        # Forked with the stop signals blocked and the parent's handlers: take the defaults, then let a
+        # signal that came meanwhile (Ctrl-C reaching the whole group) land, as a KeyboardInterrupt or
+        # SIGTERM's end, rather than in the fork's own code, where it would be lost.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+        die_with_parent(parent_pid)
+        name_process(name)
+    except KeyboardInterrupt:
+        os._exit(130)
     target(*args)
 
 
@@ -249,11 +262,17 @@ class Swarm:
 
     def start_target(self, name: str, target, args: tuple, argv: list[str] | None = None) -> Child:
         """Fork a child running ``target(*args)`` (which should end with ``os._exit``); the child ends
-        with this process (``die_with_parent``)."""
+        with this process (``die_with_parent``). SIGINT and SIGTERM are held back while it is forked: one
+        that comes meanwhile reaches this process after the fork and the child once it has its own
+        handlers, never the fork's code in between."""
         parent = os.getpid()
         body = (parent, name, target, args)
         process = _FORK.Process(target=_orphan_free, args=body, name=name, daemon=False)
-        process.start()
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         child = Child(name, argv or [], process)
         self.children[name] = child
         return child

@@ -10,6 +10,7 @@ import time
 
 import msgpack
 import numpy as np
+import psutil
 import pytest
 import zenoh
 from swarmutil import (
@@ -140,6 +141,60 @@ def test_a_sigint_or_sigterm_stops_the_swarm_and_writes_the_run_so_far(tmp_path,
     assert world["stop_reason"] == signal.Signals(signum).name and 0 < world["ticks"] < 2000
     assert len(trajectory(tmp_path)["positions"]) == world["ticks"] + 1
     assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+
+
+def _running_with(text: str) -> list[int]:
+    """Pids of the processes whose command line holds ``text`` (a launcher's forked children keep its)."""
+    return [
+        p.info["pid"]
+        for p in psutil.process_iter(["pid", "cmdline"])
+        if any(text in part for part in p.info["cmdline"] or ())
+    ]
+
+
+@pytest.mark.timeout(300)
+def test_a_signal_at_any_moment_of_the_start_up_stops_the_launch_and_leaves_nothing(tmp_path):
+    """SIGINT or SIGTERM to the launcher alone, or to its whole group (Ctrl-C), while it imports, forks the
+    world and the robots, or waits for them to join: the launch stops with 128 + S (or, before the launcher
+    runs at all, the interpreter's own death by the signal) within seconds and leaves no process. One that
+    came while the robots were being forked was lost in the fork's code (the run went on to its end and
+    exited 0), or left a half-forked robot waiting out its 30 s start-up timeout."""
+    outcomes = []
+    for k, delay in enumerate(np.arange(0.2, 1.7, 0.15)):
+        signum = (signal.SIGINT, signal.SIGTERM)[k % 2]
+        to_group = k % 3 == 2
+        out = tmp_path / f"run{k}"
+        settings = ["robots.count=12", "run.horizon=200"]
+        with launched(launch_argv(out, "a", settings), new_session=to_group) as proc:
+            time.sleep(delay)
+            (os.killpg if to_group else os.kill)(proc.pid, signum)
+            sent = time.monotonic()
+            code, err = finish(proc, 60)
+            outcomes.append((round(delay, 2), signum.name, to_group, code, round(time.monotonic() - sent, 1)))
+        assert code in (128 + signum, -signum), (outcomes, err)
+        assert outcomes[-1][-1] < 15, (outcomes, err)
+        assert "Traceback" not in err, (outcomes, err)
+        deadline = time.monotonic() + 5
+        while _running_with(str(out)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _running_with(str(out)), outcomes
+        assert not (out / "launch.tmp").exists(), outcomes
+
+
+@pytest.mark.timeout(120)
+def test_a_signal_before_the_swarm_has_joined_stops_it_within_seconds(tmp_path):
+    """Robots still starting when the world stops have not heard its stop: the launcher stops them two
+    seconds after the world has ended (it waited ten, in silence)."""
+    argv = [arg for arg in launch_argv(tmp_path, "a", ["run.horizon=200"]) if arg != "--quiet"]
+    with launched(argv) as proc:
+        for line in proc.stderr:
+            if "started in" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        code, err = finish(proc, 60)
+    assert code == 128 + signal.SIGTERM, err
+    assert time.monotonic() - sent < 8, err
 
 
 @pytest.mark.timeout(120)

@@ -1,0 +1,84 @@
+"""The launcher's supervision loop on stand-ins for its children: what it returns and how long it waits
+once a signal has come (the process tests in test_swarm_network.py cover the real thing)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from nsb_swarm.deploy.cmd_swarm import StopSignals, _supervise
+
+
+class _Process:
+    """A world process that stays alive for ``polls`` joins, then ends with ``exitcode``."""
+
+    def __init__(self, polls: int, exitcode: int) -> None:
+        self.polls, self.final, self.joins = polls, exitcode, 0
+        gone = subprocess.Popen([sys.executable, "-c", ""])
+        gone.wait()
+        self.pid = gone.pid  # reaped: signalling it finds nobody, as for a world that just ended
+
+    def is_alive(self) -> bool:
+        return self.joins < self.polls
+
+    def join(self, timeout: float | None = None) -> None:
+        self.joins += 1
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self.is_alive() else self.final
+
+
+class _World:
+    def __init__(self, process: _Process) -> None:
+        self.process, self.pid = process, process.pid
+
+
+class _Swarm:
+    children: dict = {}
+
+    def report_deaths(self) -> list:
+        return []
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        raise AssertionError("nothing to stop")
+
+
+def _signalled(*signums: signal.Signals) -> StopSignals:
+    signals = StopSignals()
+    signals.received.extend(signums)
+    return signals
+
+
+@pytest.mark.parametrize(("stop_reason", "code"), [("horizon reached", 0), ("SIGINT", 130)])
+def test_a_signal_as_the_world_finished_the_run_gives_0_else_128_plus_s(tmp_path, stop_reason, code):
+    """A Ctrl-C while the world writes a finished run: the run is complete, and the launcher says so with
+    0 (it said 130, and a script would have thrown a complete run away)."""
+    (tmp_path / "world.json").write_text(json.dumps({"stop_reason": stop_reason}))
+    world = _World(_Process(polls=3, exitcode=0))
+    assert _supervise(_Swarm(), world, _signalled(signal.SIGINT), tmp_path) == code
+
+
+def test_after_a_signal_the_launcher_waits_for_the_world_as_long_as_it_writes(tmp_path):
+    """A long run's world takes long to write: the launcher waits for it (it gave it 30 s, and its swarm's
+    exit then killed the world while it wrote); a second signal is what kills at once."""
+    (tmp_path / "world.json").write_text(json.dumps({"stop_reason": "SIGTERM"}))
+    process = _Process(polls=2000, exitcode=0)  # 2000 polls of 0.2 s: 400 s, were they real
+    assert _supervise(_Swarm(), _World(process), _signalled(signal.SIGTERM), tmp_path) == 143
+    assert process.joins >= 2000
+
+
+def test_a_second_signal_kills_the_swarm_at_once(tmp_path):
+    stopped = []
+
+    class Swarm(_Swarm):
+        def stop(self, grace_s: float = 5.0) -> None:
+            stopped.append(grace_s)
+
+    world = _World(_Process(polls=10, exitcode=0))
+    assert _supervise(Swarm(), world, _signalled(signal.SIGINT, signal.SIGINT), tmp_path) == 130
+    assert stopped == [0.0]
