@@ -518,10 +518,15 @@ class RobotNode:
     def _in_time_and_place(
         self, stats: StreamStats, key: str, tick: int, t: float, x: float, y: float
     ) -> bool:
-        """Whether a received state or pose (tick, time t in s, position (x, y) in m) is ``on_the_clock``
-        and ``plausible``; else it is refused as invalid."""
+        """Whether a received state or pose (tick, time t in s, position (x, y) in m) is ``on_the_clock``,
+        of a tick the run has and ``plausible``; else it is refused as invalid."""
         if not on_the_clock(tick, t, self.scenario.dt):
             stats.refuse(CLOCK_CHECK, f"a message on {key} whose time is not its tick's")
+            return False
+        if tick >= self.scenario.steps:
+            # No world plays it: kept, it would shadow every genuine state or pose of the run after it.
+            last = self.scenario.steps - 1
+            stats.refuse(CLOCK_CHECK, f"a message on {key} for tick {tick}, beyond the run's last ({last})")
             return False
         if not plausible_xy(x, y):
             stats.refuse(RANGE_CHECK, f"a message on {key} placing a robot beyond {POSITION_BOUND_M} m")

@@ -14,6 +14,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from nsb_swarm.agent.node import (
     AgentOptions,
@@ -399,6 +400,25 @@ async def test_a_state_or_pose_whose_time_is_not_its_ticks_is_refused_and_harms_
     assert not on_the_clock(101, 10.0, 0.1)
 
 
+async def test_a_state_or_pose_of_a_tick_beyond_the_run_is_refused_and_harms_nobody():
+    """On its tick's clock, but of a tick no world of this run plays: a pose of robot 1 for tick 99
+    took the place of its genuine poses for the rest of the run (every later one dropped as older), and
+    a state for robot 2 of tick 5000 silenced robot 2 (every genuine state dropped as stale)."""
+    sc = scenario(horizon=2.0)  # 20 steps: ticks 0..19
+    beyond = sc.steps
+    pose = Pose(robot_id=1, tick=beyond, t=beyond * sc.dt, position=[10.0, 10.0], stamp=0.0)
+    far = 5000
+    state = SensedState(
+        far, far * sc.dt, 2, np.full(2, 5.0), np.zeros((0, 2)), np.zeros(0), sc.goal, np.array([0, 1, 3])
+    )
+    forgeries = [(KEYS.pose(1), pose, "pose"), (KEYS.state(2), state, "state")]
+    result = await play_with_forgeries(sc, forgeries)  # the run is the reference's
+    counters = result.robot_counters
+    assert counters[0]["pose.invalid"] == counters[3]["pose.invalid"] == 1
+    assert counters[2]["state.invalid"] == 1
+    assert not result.run.extras["deadline_miss"].any()
+
+
 @pytest.mark.parametrize("damage", ["obstacle", "goal", "d_o"])
 async def test_a_state_with_any_point_beyond_any_arena_is_refused_and_the_robot_lives_on(damage):
     """Damage in a state's obstacles, goal or safety distances that still decodes as a huge finite number
@@ -476,6 +496,36 @@ async def test_a_command_on_another_robots_key_is_invalid_and_one_for_an_old_tic
     ]
     result = await play_with_forgeries(sc, forgeries)
     assert (result.stats["command"]["invalid"], result.stats["command"]["dropped"]) == (1, 1)
+
+
+async def test_the_world_records_what_it_sends_and_the_valid_messages_it_receives_not_garbage(tmp_path):
+    """Invalid payloads are counted and dropped, and not recorded: a flood of garbage filled run.mcap
+    (469 MB in 13 minutes), whose protocol channels are read as msgpack."""
+    sc = scenario(horizon=2.0)
+    harness = Harness(sc)
+    forger = MemoryTransport(harness.bus)
+    garbage = [b"\xc1", b"not msgpack", msgpack.packb([1, 2, 3])]
+
+    def flood(tick: int, t: float) -> None:
+        for payload in garbage:
+            forger.put(KEYS.command(1), payload, "command")
+            forger.put(KEYS.telemetry(2), payload, "telemetry")
+
+    with RunRecorder(tmp_path / "run.mcap", sc.to_dict(), sc.params.stack) as recorder:
+        try:
+            result = await harness.play(harness.world(sinks=(recorder,), tick_listeners=[flood]))
+        finally:
+            forger.close()
+    assert result.stats["command"]["invalid"] >= len(garbage) * sc.steps
+    assert result.stats["telemetry"]["invalid"] >= len(garbage) * sc.steps
+    assert np.array_equal(result.run.positions, simulate(sc).positions)
+    with open(tmp_path / "run.mcap", "rb") as file:
+        recorded = [
+            m.data for _, c, m in make_reader(file).iter_messages() if c.topic.startswith("/protocol/")
+        ]
+    assert recorded and all(isinstance(msgpack.unpackb(data), dict) for data in recorded)
+    counts = read_recording(tmp_path / "run.mcap").protocol_counts
+    assert counts[KEYS.command(1)] >= sc.steps and counts[KEYS.telemetry(2)] == 1  # its one report
 
 
 async def test_a_second_different_command_for_a_tick_is_counted_as_a_conflict():

@@ -376,15 +376,15 @@ class WorldNode:
         if isinstance(item, LivelinessEvent):
             self._membership(item)
             return
-        self._record_protocol(item.key, item.payload)
         if item.key.endswith("/telemetry"):
             self._telemetry(item)
             return
         robot = self.robot_of(item.key)  # a command for another robot is invalid (class robot_id)
         command = self.stats["command"].decode_or_count(item.payload, Command, self.n, item.key, robot)
         if command is None:
-            return
+            return  # invalid: counted, not recorded (a flood of garbage must not fill the disk)
         if not self._fresh(command):
+            self._record_protocol(item.key, item.payload)
             self.stats["command"].dropped += 1
             self._check_conflict(command, item.payload)
             return
@@ -394,6 +394,7 @@ class WorldNode:
                 RANGE_CHECK, f"a command on {item.key} driving beyond {POSITION_BOUND_M} m"
             )
             return
+        self._record_protocol(item.key, item.payload)
         self.commands[command.robot_id] = command
         self.command_payloads[command.robot_id] = item.payload
         if self.options.mode == "lockstep" and not float(command.max_age).is_integer():
@@ -431,6 +432,7 @@ class WorldNode:
         robot = self.robot_of(item.key)
         telemetry = self.stats["telemetry"].decode_or_count(item.payload, Telemetry, self.n, item.key, robot)
         if telemetry is not None:
+            self._record_protocol(item.key, item.payload)
             self.robot_counters[telemetry.robot_id] = dict(telemetry.fields)
 
     def _fresh(self, command: Command) -> bool:
