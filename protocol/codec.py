@@ -267,15 +267,42 @@ def pack(data: Mapping[str, Any]) -> bytes:
     return msgpack.packb(data, use_bin_type=True, use_single_float=False)
 
 
-def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Parse a payload that must be exactly one msgpack map with string keys.
+MAX_PAYLOAD_BYTES = 1 << 20
+"""The longest payload a receiver reads, bytes (1 MiB; a scenario reply may be ``MAX_SCENARIO_BYTES``): far
+above any message of a swarm of thousands, and a bound on what a foreign payload can make a receiver
+build (50 MB of msgpack floats took 1 GB to decode)."""
+
+MAX_SCENARIO_BYTES = 16 << 20
+"""The longest scenario reply a robot reads, bytes (16 MiB)."""
+
+
+def _unique_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    """A msgpack map's pairs as a dict, refusing a repeated key (else the last value would win where
+    another reader might keep the first: the same bytes would be two different messages)."""
+    data = dict(pairs)
+    if len(data) != len(pairs):
+        seen: set = set()
+        repeated = next(key for key, _ in pairs if key in seen or seen.add(key))
+        raise ProtocolError(f"a map repeats the key {repeated!r}", "encoding")
+    return data
+
+
+def unpack_map(payload: bytes | bytearray | memoryview, limit: int = MAX_PAYLOAD_BYTES) -> dict[str, Any]:
+    """Parse a payload that must be exactly one msgpack map with string keys, none repeated in any map
+    of it, of at most ``limit`` bytes.
 
     Raises:
-        ProtocolError: kind ``"encoding"`` if the bytes are not one msgpack object, ``"envelope"`` if
-            the object is not a map.
+        ProtocolError: kind ``"encoding"`` if the bytes are more than ``limit``, not one msgpack object,
+            or hold a map with a repeated key; ``"envelope"`` if the object is not a map.
     """
+    if len(payload) > limit:
+        raise ProtocolError(f"payload of {len(payload)} bytes, over the limit of {limit}", "encoding")
     try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        data = msgpack.unpackb(
+            payload, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_unique_keys
+        )
+    except ProtocolError:
+        raise
     except Exception as error:  # msgpack raises several unrelated types for malformed input
         detail = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
         raise ProtocolError(f"payload is not valid msgpack ({detail})", "encoding") from None
@@ -285,9 +312,22 @@ def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
 
 
 def peek_map(payload: bytes | bytearray | memoryview) -> dict[str, Any] | None:
-    """The map ``unpack_map`` would return, or None where it would raise (without saying why)."""
+    """The map ``unpack_map`` would return, or None where it would raise (without saying why). Only the
+    outer map is checked for a repeated key (by the count in its header): the fast readers that use
+    this take only flat maps and leave anything else to ``unpack_map``."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
     try:
         data = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
     except Exception:  # as in unpack_map
         return None
-    return data if type(data) is dict else None
+    return data if type(data) is dict and len(data) == _map_length(payload) else None
+
+
+def _map_length(payload: bytes | bytearray | memoryview) -> int:
+    """The number of pairs the header of the msgpack map at the start of ``payload`` announces."""
+    head = payload[0]
+    if head & 0xF0 == 0x80:  # fixmap
+        return head & 0x0F
+    size = {0xDE: 2, 0xDF: 4}[head]  # map 16, map 32 (a dict was decoded: nothing else)
+    return int.from_bytes(payload[1 : 1 + size], "big")

@@ -19,6 +19,7 @@ import numpy as np
 
 from nsb_swarm.protocol.codec import (
     _INT_LIMIT,
+    MAX_SCENARIO_BYTES,
     Array,
     FieldKind,
     Flag,
@@ -559,7 +560,7 @@ def decode_scenario(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
         ProtocolError: not msgpack, not a map, wrong version, not a scenario, or a payload whose
             ``scenario`` field is missing, not a map, or accompanied by other fields.
     """
-    data = unpack_map(payload)
+    data = unpack_map(payload, MAX_SCENARIO_BYTES)
     tag = _check_envelope(data)
     if tag != _SCENARIO_TYPE:
         raise ProtocolError(f"unexpected message type {tag!r} (expected scenario)", "type")

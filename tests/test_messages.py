@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from nsb_swarm.protocol.codec import MAX_PAYLOAD_BYTES
 from nsb_swarm.protocol.messages import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -314,6 +315,43 @@ def test_every_decode_error_class_raises_with_a_clear_reason(payload, kind, reas
     assert caught.value.kind == kind
     assert reason in caught.value.reason
     assert str(caught.value) == caught.value.reason
+
+
+def _with_repeated(fields: dict, key: str, value) -> bytes:
+    """A msgpack map of ``fields`` and then ``key`` once more, with ``value`` (bytes: already encoded)."""
+    pairs = [*fields.items(), (key, value)]
+    body = b"".join(msgpack.packb(k) + (v if isinstance(v, bytes) else msgpack.packb(v)) for k, v in pairs)
+    return bytes([0x80 | len(pairs)]) + body
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        _with_repeated(_pose_map(), "tick", 7),
+        _with_repeated(_pose_map(v=2), "v", 1),
+        _with_repeated(
+            {"v": 1, "type": "telemetry", "robot_id": 0}, "fields", _with_repeated({"a": 1.0}, "a", 2.0)
+        ),
+    ],
+    ids=["pose-tick", "version", "nested"],
+)
+def test_a_map_that_repeats_a_key_is_refused_by_every_reader(payload):
+    """msgpack lets a map repeat a key; one reader keeps the last value, another the first: the same bytes
+    are two messages. Refused (class encoding), by the full decode and by the poses' fast reader."""
+    with pytest.raises(ProtocolError, match="a map repeats the key") as caught:
+        decode(payload)
+    assert caught.value.kind == "encoding"
+    assert pose_fields(payload, 4, 0) is None
+
+
+def test_a_payload_over_the_size_limit_is_refused_before_it_is_read():
+    """A 50 MB array of floats took a receiver 1 GB to decode; payloads over 1 MiB are refused unread."""
+    big = msgpack.packb(_pose_map(position=[1.0] * (MAX_PAYLOAD_BYTES // 9 + 1)))
+    assert len(big) > MAX_PAYLOAD_BYTES
+    with pytest.raises(ProtocolError, match=r"over the limit of 1048576") as caught:
+        decode(big)
+    assert caught.value.kind == "encoding"
+    assert pose_fields(big, 4, 0) is None
 
 
 def test_an_unexpected_type_is_refused_naming_what_was_expected():
