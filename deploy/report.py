@@ -334,12 +334,14 @@ def liveness(run: Run) -> dict[str, Any]:
 
 
 def stream_totals(world: Mapping[str, Any]) -> dict[str, Any]:
-    """Per stream the messages sent, received, invalid and dropped: the world's, and the robots' summed
-    (their fault layers' counters with them); and the world's fault layer's counters."""
+    """Per stream the messages sent, received, invalid (and by class) and dropped: the world's, and the
+    robots' summed (their fault layers' counters with them); and the world's fault layer's counters."""
     robots: dict[str, dict[str, float]] = {}
     for counters in world.get("robots", {}).values():
         for name, value in counters.items():
             stream, _, counter = name.rpartition(".")
+            if stream.endswith(".invalid"):  # one class of the invalid ones: "pose.invalid.encoding"
+                stream, counter = stream.removesuffix(".invalid"), f"invalid.{counter}"
             totals = robots.setdefault(stream or name, {})
             totals[counter] = totals.get(counter, 0.0) + value
     return {

@@ -53,13 +53,16 @@ class StreamStats:
         self._held_back = 0
 
     def as_dict(self) -> dict[str, int]:
-        """The four counters: ``{"sent", "received", "invalid", "dropped"}``."""
-        return {
+        """The four counters ``{"sent", "received", "invalid", "dropped"}``, then ``"invalid.<class>"`` for
+        each class of ``invalid_by_kind`` that counted any (PROTOCOL.md section 4's classes)."""
+        counters = {
             "sent": self.sent,
             "received": self.received,
             "invalid": self.invalid,
             "dropped": self.dropped,
         }
+        counters.update({f"invalid.{kind}": n for kind, n in sorted(self.invalid_by_kind.items()) if n})
+        return counters
 
     def decode_or_count(
         self,

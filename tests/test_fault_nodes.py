@@ -517,6 +517,8 @@ async def test_the_world_records_what_it_sends_and_the_valid_messages_it_receive
         finally:
             forger.close()
     assert result.stats["command"]["invalid"] >= len(garbage) * sc.steps
+    command = result.stats["command"]  # by class too (PROTOCOL.md section 4)
+    assert command["invalid.encoding"] + command["invalid.envelope"] == command["invalid"]
     assert result.stats["telemetry"]["invalid"] >= len(garbage) * sc.steps
     assert np.array_equal(result.run.positions, simulate(sc).positions)
     with open(tmp_path / "run.mcap", "rb") as file:

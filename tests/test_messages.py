@@ -487,8 +487,9 @@ def test_stats_count_received_and_invalid_and_rate_limit_warnings(caplog):
         assert stats.decode_or_count(good, n_robots=1) is None
         clock.now = 6.0
         assert stats.decode_or_count(msgpack.packb(_pose_map(t=None))) is None
-    assert stats.as_dict() == {"sent": 0, "received": 1, "invalid": 5, "dropped": 0}
     assert stats.invalid_by_kind == {"encoding": 1, "version": 1, "type": 1, "robot_id": 1, "value": 1}
+    by_class = {f"invalid.{kind}": 1 for kind in ("encoding", "robot_id", "type", "value", "version")}
+    assert stats.as_dict() == {"sent": 0, "received": 1, "invalid": 5, "dropped": 0, **by_class}
     lines = [record.getMessage() for record in caplog.records]
     assert lines == [
         "pose: dropped invalid message on nsb/r/robot/1/pose: payload is not valid msgpack (FormatError)",

@@ -303,6 +303,8 @@ def test_stream_totals_sum_the_robots_counters_per_stream():
     assert totals["world_faults"] == {}
     lossy = {"fault_counters": {"fault.1-drop.command.dropped": 123}}
     assert stream_totals(lossy)["world_faults"] == {"fault.1-drop.command.dropped": 123}
+    by_class = {"0": {"pose.invalid": 2.0, "pose.invalid.clock": 2.0}, "1": {"pose.invalid.clock": 1.0}}
+    assert stream_totals({"robots": by_class})["robots"] == {"pose": {"invalid": 2.0, "invalid.clock": 3.0}}
 
 
 # --- aggregate ---------------------------------------------------------------------------------------
