@@ -591,9 +591,12 @@ def launch_manifest(out: Path):
     put back the launch.json that was there (or remove the new one), so that the directory keeps the run
     it held. A world that died mid-run leaves its recording (which ``world --resume`` takes up), and
     this launch.json beside it."""
+    from nsb_swarm.deploy.processes import remove_if_empty
+
     manifest, written = out / "launch.json", (out / "world.json", out / "run.mcap")
     earlier = manifest.read_bytes() if manifest.is_file() else None
     earlier_run = [_file_stamp(path) for path in written]
+    made = not out.exists()
     try:
         yield manifest
     finally:
@@ -602,6 +605,8 @@ def launch_manifest(out: Path):
                 manifest.unlink(missing_ok=True)
             else:
                 manifest.write_bytes(earlier)
+            if made:
+                remove_if_empty(out)
 
 
 def _file_stamp(path: Path) -> tuple[int, int] | None:
@@ -641,6 +646,8 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
         if len(signals.received) > 1:
             return _kill_swarm(swarm, signals.received[1])
         world.process.join(0.2)
+    if stopped_by is None and signals.received:  # it came as the world ended (Ctrl-C reached both)
+        stopped_by = signals.received[0]
     swarm.report_deaths()
     code = world.process.exitcode
     if router_lost:

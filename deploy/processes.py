@@ -339,6 +339,8 @@ def _sinks(
 
         if problem := file_in_the_way(out_dir):
             raise NotADirectoryError(problem)
+        if not Path(out_dir).exists():  # made for this run: gone again if the run writes nothing in it
+            stack.callback(remove_if_empty, Path(out_dir))
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise PermissionError(f"cannot write in the run directory {out_dir}")
@@ -347,6 +349,7 @@ def _sinks(
         def make() -> RunRecorder:
             if keep_crashed:
                 keep_crashed_recording(out_dir)
+            forget_earlier_results(Path(out_dir))
             return RunRecorder(path, content, scenario.params.stack)
 
         recorder = RecorderOnFirstTick(make)
@@ -358,6 +361,26 @@ def _sinks(
         print(f"world: live view on {view.url} (open it in Foxglove)", file=sys.stderr, flush=True)
         sinks.append(stack.enter_context(view))
     return sinks
+
+
+def remove_if_empty(directory: Path) -> None:
+    """Remove ``directory`` if nothing is in it (a run directory made for a run that wrote nothing)."""
+    with contextlib.suppress(OSError):
+        directory.rmdir()
+
+
+WORLD_FILE = "world.json"
+"""The world's network figures, beside ``rundir.RUN_FILES``."""
+
+
+def forget_earlier_results(out_dir: Path) -> None:
+    """Remove an earlier run's results from ``out_dir`` as this run's recording replaces its ``run.mcap``:
+    kept, they would describe a run that is no longer there, beside a recording of another (a launch
+    killed before its world wrote them left the two mixed, with nothing to tell)."""
+    from nsb_swarm.world.rundir import RUN_FILES
+
+    for name in (*RUN_FILES, WORLD_FILE):
+        (out_dir / name).unlink(missing_ok=True)
 
 
 def write_world_result(result: WorldResult, out_dir: Path, ages: dict) -> dict:
@@ -389,7 +412,7 @@ def write_world_result(result: WorldResult, out_dir: Path, ages: dict) -> dict:
         "tick_wall_s": result.tick_wall_s,
         "clock_origin_s": result.clock_origin_s,
     }
-    (Path(out_dir) / "world.json").write_text(json.dumps(network, indent=2))
+    (Path(out_dir) / WORLD_FILE).write_text(json.dumps(network, indent=2))
     return metrics
 
 

@@ -273,6 +273,18 @@ def test_a_world_nobody_could_reach_says_so_when_its_swarm_does_not_join():
     assert reachable.returncode == 3 and "nothing could reach" not in reachable.stderr, reachable.stderr
 
 
+@pytest.mark.timeout(60)
+def test_a_world_that_writes_nothing_leaves_no_empty_run_directory(tmp_path):
+    """A swarm that does not join: the run directory the world made for it is removed again (it stayed,
+    empty); one that was there stays."""
+    made, there = tmp_path / "new", tmp_path / "there"
+    there.mkdir()
+    for out in (made, there):
+        result = _nsb("world", *SMALL, "--run", "nobody", "--out", str(out), "--join-timeout", "0.5")
+        assert result.returncode == 3, result.stderr
+    assert not made.exists() and there.is_dir()
+
+
 def test_an_agent_that_reaches_nobody_says_where_it_looked():
     port = free_port()  # nobody listens there
     argv = ["agent", "--id", "0", "--run", unique_run_id("alone"), "--connect", endpoint(port)]

@@ -82,3 +82,10 @@ def test_a_second_signal_kills_the_swarm_at_once(tmp_path):
     world = _World(_Process(polls=10, exitcode=0))
     assert _supervise(Swarm(), world, _signalled(signal.SIGINT, signal.SIGINT), tmp_path) == 130
     assert stopped == [0.0]
+
+
+def test_a_signal_that_came_as_the_world_ended_counts_as_the_stop(tmp_path):
+    """Ctrl-C reaches the launcher and the world at once, and the world is gone before the launcher
+    looks: the launch was stopped by the signal (128 + S), not lost with its world (the world's 1)."""
+    world = _World(_Process(polls=0, exitcode=1))
+    assert _supervise(_Swarm(), world, _signalled(signal.SIGINT), tmp_path) == 130

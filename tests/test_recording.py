@@ -341,3 +341,25 @@ def _write_until_killed(path: str, give_up_s: float = 30.0) -> None:
 
 if __name__ == "__main__":
     _write_until_killed(sys.argv[1])
+
+
+def test_a_world_that_starts_recording_clears_an_earlier_runs_results_and_not_before(tmp_path: Path) -> None:
+    """The first tick recorded replaces the earlier run's run.mcap: its metrics, trajectory, scenario,
+    plot and world.json go with it (kept, a launch killed before the world wrote its own left two runs
+    mixed in one directory); a world that records nothing leaves them as they were."""
+    import contextlib
+
+    from nsb_swarm.deploy.processes import WORLD_FILE, _sinks
+    from nsb_swarm.world.rundir import RUN_FILES
+    from nsb_swarm.world.scenario import load_case
+
+    earlier = [tmp_path / name for name in (*RUN_FILES, WORLD_FILE, "launch.json")]
+    for path in earlier:
+        path.write_text("an earlier run")
+    scenario = load_case("a", overrides={"robots.count": N})
+    with contextlib.ExitStack() as stack:
+        (recorder,) = _sinks(stack, scenario, tmp_path, None, keep_crashed=False)
+        assert all(path.exists() for path in earlier)  # nothing recorded yet
+        recorder.write_tick(**synthetic_tick(0))
+    assert [path.name for path in earlier if path.exists()] == ["launch.json"]  # the launcher's own
+    assert len(read_recording(tmp_path / "run.mcap").ticks) == 1

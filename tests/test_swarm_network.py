@@ -179,6 +179,8 @@ def test_a_signal_at_any_moment_of_the_start_up_stops_the_launch_and_leaves_noth
             time.sleep(0.1)
         assert not _running_with(str(out)), outcomes
         assert not (out / "launch.tmp").exists(), outcomes
+        if not (out / "run.mcap").exists():  # stopped before its first tick: nothing, not an empty directory
+            assert not out.exists(), (outcomes, sorted(p.name for p in out.iterdir()))
 
 
 @pytest.mark.timeout(120)

@@ -23,6 +23,10 @@ from nsb_swarm.world.scenario import Scenario
 _EXTRA = "extra_"
 
 
+RUN_FILES = ("metrics.json", "trajectory.npz", "scenario.json", "trajectories.png")
+"""The files ``write_run`` writes."""
+
+
 def file_in_the_way(out: str | Path) -> str | None:
     """Why the directory ``out`` (an ``--out``) cannot be written because a file stands there, or None."""
     if Path(out).exists() and not Path(out).is_dir():
