@@ -129,12 +129,7 @@ def add_parsers(subparsers: Any) -> None:
     _add_faults(
         world, "the message faults that target the world; every fault is logged as it starts and ends"
     )
-    world.add_argument(
-        "--tick-file",
-        metavar="PATH",
-        help='keep PATH holding {"tick", "t", "wall"} of the current tick (rewritten atomically, at most '
-        "every 20 ms), for tools that follow simulated time without a Zenoh session",
-    )
+    _add_tick_file(world)
     world.add_argument(
         "--resume",
         action="store_true",
@@ -209,7 +204,17 @@ def add_parsers(subparsers: Any) -> None:
     launch.add_argument("--quiet", action="store_true", help="no progress line")
     add_live_argument(launch)
     _add_faults(launch, "given to the world and every robot (process faults are not applied by launch)")
+    _add_tick_file(launch, " (the world's)")
     launch.set_defaults(func=run_launch_command)
+
+
+def _add_tick_file(parser: argparse.ArgumentParser, whose: str = "") -> None:
+    parser.add_argument(
+        "--tick-file",
+        metavar="PATH",
+        help=f'keep PATH holding {{"tick", "t", "wall"}} of the current tick{whose} (rewritten atomically, '
+        "at most every 20 ms), for tools that follow simulated time without a Zenoh session",
+    )
 
 
 def add_live_argument(parser: argparse.ArgumentParser, what: str = "the running swarm") -> None:
@@ -484,6 +489,8 @@ def run_launch_command(args: argparse.Namespace) -> int:
         world_args.append("--progress")
     if args.live is not None:
         world_args += ["--live", str(args.live)]
+    if args.tick_file:
+        world_args += ["--tick-file", args.tick_file]
     started = time.monotonic()
     extra = ["--lease", str(args.lease), "--event-loop", args.event_loop]
     out = Path(args.out)

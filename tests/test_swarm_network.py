@@ -4,6 +4,8 @@ simulator) and the membership rules under real process faults."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import time
@@ -90,10 +92,12 @@ def test_lockstep_case_a_equals_reference_bit_for_bit_router(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_sigkilled_robot_is_noticed_within_a_second_and_the_rest_converge(tmp_path):
-    victim = 4
-    with launched(launch_argv(tmp_path, "a", SMALL)) as proc:
+    victim, tick_file = 4, tmp_path / "tick.json"
+    with launched(launch_argv(tmp_path, "a", SMALL, ["--tick-file", str(tick_file)])) as proc:
         manifest = wait_for_manifest(tmp_path, proc)
-        time.sleep(3.0)  # joined and well into the run
+        # Well into the run, and at the same moment of it on every machine: killed late (at a wall time
+        # that a fast machine reached near the goal), its body, kept as an obstacle, closes the goal.
+        _await_tick(tick_file, 150, proc)
         killed_at = time.time()
         os.kill(manifest["pids"][f"robot {victim}"], signal.SIGKILL)
         code, err = finish(proc, 280)
@@ -141,6 +145,17 @@ def test_a_sigint_or_sigterm_stops_the_swarm_and_writes_the_run_so_far(tmp_path,
     assert world["stop_reason"] == signal.Signals(signum).name and 0 < world["ticks"] < 2000
     assert len(trajectory(tmp_path)["positions"]) == world["ticks"] + 1
     assert not [name for name, pid in manifest["pids"].items() if alive(pid)]
+
+
+def _await_tick(tick_file, tick: int, proc, timeout_s: float = 120.0) -> None:
+    """Wait until the world's tick file says ``tick`` or later."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            if json.loads(tick_file.read_text())["tick"] >= tick:
+                return
+        time.sleep(0.005)
+    raise AssertionError(f"the world did not reach tick {tick}")
 
 
 def _running_with(text: str) -> list[int]:
