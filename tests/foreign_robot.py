@@ -90,10 +90,36 @@ def _check_map_keys(obj: Any) -> None:
             _check_map_keys(item)
 
 
-def decode_envelope(payload: bytes, expected_type: str) -> dict:
+MAX_PAYLOAD = 1 << 20
+"""Class ``encoding``: a longer payload is refused unread (a scenario reply may be 16 MiB)."""
+
+
+class _RepeatedKeyError(Exception):
+    pass
+
+
+def _unique_pairs(pairs: list) -> dict:
+    """Class ``encoding``: a map must not repeat a key."""
+    if len({key for key, _ in pairs}) != len(pairs):
+        raise _RepeatedKeyError
+    return dict(pairs)
+
+
+def decode_envelope(payload: bytes, expected_type: str, limit: int = MAX_PAYLOAD) -> dict:
     """Decode one payload and check encoding, envelope, version and type (classes 1-4)."""
+    if len(payload) > limit:
+        raise ProtocolError("encoding", f"{len(payload)} bytes, over {limit}")
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True, timestamp=0)
+        obj = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=False,
+            use_list=True,
+            timestamp=0,
+            object_pairs_hook=_unique_pairs,
+        )
+    except _RepeatedKeyError:
+        raise ProtocolError("encoding", "a map repeats a key") from None
     except Exception as exc:  # ExtraData, truncated data, bad UTF-8, unhashable keys, ...
         raise ProtocolError("encoding", f"not one msgpack object ({type(exc).__name__}: {exc})") from None
     _check_map_keys(obj)
@@ -175,10 +201,12 @@ def check_robot_id(robot_id: int, n_robots: int, key_id: int | None) -> None:
         raise ProtocolError("robot_id", f"robot_id {robot_id} on the key of robot {key_id}")
 
 
-def check_clock(tick: int, t: float, dt: float) -> None:
-    """Class ``clock``: ``t`` must be the tick's time within half a step."""
+def check_clock(tick: int, t: float, dt: float, steps: int) -> None:
+    """Class ``clock``: ``t`` must be the tick's time within half a step, and the tick one of the run's."""
     if not abs(t - tick * dt) < dt / 2:
         raise ProtocolError("clock", f"t={t} is not the time of tick {tick}")
+    if tick >= steps:
+        raise ProtocolError("clock", f"tick {tick} is beyond the run's last, {steps - 1}")
 
 
 def check_range(position: list[float]) -> None:
@@ -214,7 +242,7 @@ class Pose:
     position: list[float]
 
 
-def parse_state(payload: bytes, key_id: int, n_robots: int, dt: float) -> SensedState:
+def parse_state(payload: bytes, key_id: int, n_robots: int, dt: float, steps: int) -> SensedState:
     """Decode and validate a ``sensed_state`` received on the key of robot ``key_id``."""
     obj = decode_envelope(payload, "sensed_state")
     check_fields(obj, STATE_FIELDS)
@@ -230,12 +258,12 @@ def parse_state(payload: bytes, key_id: int, n_robots: int, dt: float) -> Sensed
     check_robot_id(robot_id, n_robots, key_id)
     if neighbours and neighbours[-1] >= n_robots:
         raise ProtocolError("robot_id", f"neighbour {neighbours[-1]} >= N = {n_robots}")
-    check_clock(tick, t, dt)
+    check_clock(tick, t, dt, steps)
     check_range(position)
     return SensedState(tick, t, position, obstacles, d_o, goal, neighbours)
 
 
-def parse_pose(payload: bytes, key_id: int, n_robots: int, dt: float) -> Pose:
+def parse_pose(payload: bytes, key_id: int, n_robots: int, dt: float, steps: int) -> Pose:
     """Decode and validate a ``pose`` received on the key of robot ``key_id``."""
     obj = decode_envelope(payload, "pose")
     check_fields(obj, POSE_FIELDS)
@@ -243,7 +271,7 @@ def parse_pose(payload: bytes, key_id: int, n_robots: int, dt: float) -> Pose:
     t, position = as_float(obj["t"], "t"), as_floats(obj["position"], "position", 2)
     as_float(obj["stamp"], "stamp")
     check_robot_id(robot_id, n_robots, key_id)
-    check_clock(tick, t, dt)
+    check_clock(tick, t, dt, steps)
     check_range(position)
     return Pose(robot_id, tick, t, position)
 
@@ -262,7 +290,7 @@ def parse_control(payload: bytes) -> str:
 
 def parse_scenario(payload: bytes) -> dict:
     """Decode and validate the scenario reply; return the inner scenario map."""
-    obj = decode_envelope(payload, "scenario")
+    obj = decode_envelope(payload, "scenario", 16 << 20)
     check_fields(obj, ("scenario",))
     if not isinstance(obj["scenario"], dict):
         raise ProtocolError("value", "scenario is not a map")
@@ -436,6 +464,7 @@ class Robot:
         self.scenario: Scenario | None = None
         self.n_robots = 0
         self.dt = 0.0
+        self.steps = 0
         self.latest_pose: bytes | None = None
         self.poses: dict[int, dict[int, Pose]] = {}
         self.gone: set[int] = set()
@@ -544,6 +573,7 @@ class Robot:
             log.error("the world's scenario is not usable: %s", exc)
             return False
         self.n_robots, self.dt = int(self.scenario.n_robots), float(self.scenario.dt)
+        self.steps = int(self.scenario.steps)
         if self.opt.robot_id >= self.n_robots:
             log.error("robot id %d is not below N = %d", self.opt.robot_id, self.n_robots)
             return False
@@ -634,7 +664,7 @@ class Robot:
         stats = self.stats["state"]
         try:
             key_id = robot_key_id(key, f"{self.base}/robot", "/state")
-            state = parse_state(sample.payload.to_bytes(), key_id, self.n_robots, self.dt)
+            state = parse_state(sample.payload.to_bytes(), key_id, self.n_robots, self.dt, self.steps)
         except ProtocolError as exc:
             self.stats.invalid("state", exc)
             return False
@@ -684,7 +714,7 @@ class Robot:
             return False
         stats = self.stats["pose"]
         try:
-            pose = parse_pose(sample.payload.to_bytes(), key_id, self.n_robots, self.dt)
+            pose = parse_pose(sample.payload.to_bytes(), key_id, self.n_robots, self.dt, self.steps)
         except ProtocolError as exc:
             self.stats.invalid("pose", exc)
             return False

@@ -105,10 +105,12 @@ def _pairs_to_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
 
 def decode_envelope(payload: bytes, expected_type: str) -> dict[Any, Any]:
     """Decode one payload and check its encoding, envelope, version and type."""
+    if len(payload) > 1 << 20:
+        raise ProtocolError("encoding", f"{len(payload)} bytes, over 1 MiB")
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, object_pairs_hook=_pairs_to_map)
     except _DuplicateKeyError:
-        raise ProtocolError("fields", "a map holds a key twice") from None
+        raise ProtocolError("encoding", "a map holds a key twice") from None
     except Exception as exc:  # any decoder failure is an encoding error
         raise ProtocolError("encoding", f"not one msgpack object ({type(exc).__name__})") from None
     if not isinstance(obj, dict) or "v" not in obj or not isinstance(obj.get("type"), str):

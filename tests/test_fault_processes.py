@@ -383,10 +383,13 @@ def scripted(out, horizon: float, actions: list[dict]) -> tuple[int, str]:
 
 @pytest.mark.timeout(240)
 def test_a_restarted_robot_rejoins_and_converges(tmp_path):
-    victim, horizon = 4, 85.0
+    """Killed at tick 100 and started again at tick 110 (not after a second of wall time, which a fast
+    machine played as 100 ticks and more, and the robot did not catch up by the horizon), with time to
+    catch up."""
+    victim, horizon = 4, 100.0
     actions = [
         {"tick": 100, "do": "kill_robot", "robot": victim},
-        {"tick": 100, "sleep_s": 1.0, "do": "start_robot", "robot": victim},
+        {"tick": 110, "do": "start_robot", "robot": victim},
     ]
     code, err = scripted(tmp_path, horizon, actions)
     assert code == 0, err
