@@ -387,6 +387,9 @@ def run_world_command(args: argparse.Namespace) -> int:
     if args.resume and not (args.out and (Path(args.out) / "run.mcap").exists()):
         print("nsb-swarm world: --resume needs --out DIR holding the run.mcap to resume", file=sys.stderr)
         return 2
+    if problem := _tick_file_problem(args.tick_file):
+        print(f"nsb-swarm world: {problem}", file=sys.stderr)
+        return 2
     options = WorldOptions(
         mode=args.clock,
         join_timeout_s=args.join_timeout,
@@ -413,6 +416,13 @@ def run_world_command(args: argparse.Namespace) -> int:
             event_loop=args.event_loop,
         ),
     )
+
+
+def _tick_file_problem(path: str | None) -> str:
+    """Why ``--tick-file`` cannot be written ('' if it can, or is not given): its folder must exist."""
+    if path and not Path(path).resolve().parent.is_dir():
+        return f"--tick-file {path}: its folder does not exist"
+    return ""
 
 
 def _world_faults(schedule):
@@ -503,7 +513,9 @@ def run_launch_command(args: argparse.Namespace) -> int:
             if args.topology == "router":
                 swarm.start_router()
             world = swarm.start_world(scenario_argv(args), world_args)
-        except RuntimeError as error:  # the child has said why
+        except RuntimeError as error:  # the child has said why, or a signal stopped it first
+            if signals.received:
+                return 128 + signals.received[0]
             print(f"nsb-swarm launch: {error}", file=sys.stderr)
             return 1
         for i in range(scenario.n_robots):
@@ -529,7 +541,7 @@ def _unusable_launch(args: argparse.Namespace, n: int) -> str:
     from nsb_swarm.deploy.schedule import ScheduleError
     from nsb_swarm.world.rundir import file_in_the_way
 
-    if problem := file_in_the_way(args.out):
+    if problem := file_in_the_way(args.out) or _tick_file_problem(args.tick_file):
         return problem
     try:
         schedule = _faults(args)
@@ -580,7 +592,8 @@ class StopSignals:
 
     def __enter__(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM):
-            self._before[sig] = signal.signal(sig, self._note)
+            if signal.getsignal(sig) is not signal.SIG_IGN:  # ignored (a shell's background job): it stays so
+                self._before[sig] = signal.signal(sig, self._note)
         return self
 
     def __exit__(self, *exc_info) -> None:
@@ -598,12 +611,12 @@ def launch_manifest(out: Path):
     put back the launch.json that was there (or remove the new one), so that the directory keeps the run
     it held. A world that died mid-run leaves its recording (which ``world --resume`` takes up), and
     this launch.json beside it."""
-    from nsb_swarm.deploy.processes import remove_if_empty
+    from nsb_swarm.deploy.processes import missing_folders, remove_if_empty
 
     manifest, written = out / "launch.json", (out / "world.json", out / "run.mcap")
     earlier = manifest.read_bytes() if manifest.is_file() else None
     earlier_run = [_file_stamp(path) for path in written]
-    made = not out.exists()
+    made = missing_folders(out)
     try:
         yield manifest
     finally:
@@ -612,8 +625,7 @@ def launch_manifest(out: Path):
                 manifest.unlink(missing_ok=True)
             else:
                 manifest.write_bytes(earlier)
-            if made:
-                remove_if_empty(out)
+            remove_if_empty(made)
 
 
 def _file_stamp(path: Path) -> tuple[int, int] | None:
@@ -637,7 +649,8 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
     stopped_by, router_lost = None, False
     while world.process.is_alive():
         ended = swarm.report_deaths()
-        if not router_lost and any(child.name == "router" for child in ended):
+        lost = any(child.name == "router" for child in ended)
+        if lost and not router_lost and not signals.received:  # not the router a Ctrl-C reached too
             router_lost = True
             _say("launcher: the router is gone and nothing can reach anything: stopping the run")
             with contextlib.suppress(ProcessLookupError):

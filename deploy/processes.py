@@ -161,19 +161,32 @@ class TickFile:
     def __init__(
         self, path: Path, min_period_s: float = 0.02, clock: Callable[[], float] = time.monotonic
     ) -> None:
-        """Write to ``path`` (its folder must exist) at most every ``min_period_s`` seconds of ``clock``."""
+        """Write to ``path`` (its folder must exist) at most every ``min_period_s`` seconds of ``clock``;
+        a file an earlier run left there is removed, so that nobody takes its tick for this run's."""
         self.path = Path(path)
         self.min_period_s = min_period_s
         self.clock = clock
         self._written: tuple[int, float] | None = None
+        self._latest: tuple[int, float] | None = None
+        self.path.unlink(missing_ok=True)
 
     def __call__(self, tick: int, t: float) -> None:
-        """The world is on ``tick`` (simulated time ``t``, s): say so unless it was said just now."""
+        """The world is on ``tick`` (simulated time ``t``, s): say so unless it was said just now (then
+        ``flush`` says it at the end, if no later call has)."""
+        self._latest = (tick, t)
         now = self.clock()
         if self._written is not None and (
             self._written[0] == tick or now - self._written[1] < self.min_period_s
         ):
             return
+        self._write(tick, t, now)
+
+    def flush(self) -> None:
+        """Write the latest tick if it has not been: the run's last ticks came within ``min_period_s``."""
+        if self._latest is not None and (self._written is None or self._written[0] != self._latest[0]):
+            self._write(*self._latest, self.clock())
+
+    def _write(self, tick: int, t: float, now: float) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")
         tmp.write_text(json.dumps({"tick": tick, "t": t, "wall": time.time()}))
         os.replace(tmp, self.path)
@@ -300,6 +313,9 @@ def run_world(
                 )
                 print(f"world: {error}{hint}", file=sys.stderr)
                 return EXIT_JOIN_TIMEOUT
+            finally:
+                for listener in listeners:
+                    listener.flush()  # the run's last tick, if it came too soon after the one before
         from nsb_swarm.world.metrics import fell_behind, staleness, world_behind
 
         stopped_early = result.run.steps == (result.resumed_from or 0) and result.stop_reason in SIGNALS
@@ -339,8 +355,7 @@ def _sinks(
 
         if problem := file_in_the_way(out_dir):
             raise NotADirectoryError(problem)
-        if not Path(out_dir).exists():  # made for this run: gone again if the run writes nothing in it
-            stack.callback(remove_if_empty, Path(out_dir))
+        stack.callback(remove_if_empty, missing_folders(Path(out_dir)))  # made for a run that wrote nothing
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         if not os.access(out_dir, os.W_OK | os.X_OK):
             raise PermissionError(f"cannot write in the run directory {out_dir}")
@@ -363,10 +378,23 @@ def _sinks(
     return sinks
 
 
-def remove_if_empty(directory: Path) -> None:
-    """Remove ``directory`` if nothing is in it (a run directory made for a run that wrote nothing)."""
-    with contextlib.suppress(OSError):
-        directory.rmdir()
+def missing_folders(path: Path) -> list[Path]:
+    """The folders of ``path`` (itself included) that do not exist yet, deepest first."""
+    missing = []
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def remove_if_empty(folders: list[Path]) -> None:
+    """Remove each of ``folders`` (deepest first) that is empty: the run directory, and the folders above
+    it, made for a run that wrote nothing; the first that is not empty ends it."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 WORLD_FILE = "world.json"

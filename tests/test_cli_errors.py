@@ -275,14 +275,14 @@ def test_a_world_nobody_could_reach_says_so_when_its_swarm_does_not_join():
 
 @pytest.mark.timeout(60)
 def test_a_world_that_writes_nothing_leaves_no_empty_run_directory(tmp_path):
-    """A swarm that does not join: the run directory the world made for it is removed again (it stayed,
-    empty); one that was there stays."""
-    made, there = tmp_path / "new", tmp_path / "there"
+    """A swarm that does not join: the run directory the world made for it, and the folder it made above
+    it, are removed again (they stayed, empty); one that was there stays."""
+    made, there = tmp_path / "new" / "run", tmp_path / "there"
     there.mkdir()
     for out in (made, there):
         result = _nsb("world", *SMALL, "--run", "nobody", "--out", str(out), "--join-timeout", "0.5")
         assert result.returncode == 3, result.stderr
-    assert not made.exists() and there.is_dir()
+    assert not (tmp_path / "new").exists() and there.is_dir()  # nor the folder made above it
 
 
 def test_an_agent_that_reaches_nobody_says_where_it_looked():
@@ -293,3 +293,14 @@ def test_an_agent_that_reaches_nobody_says_where_it_looked():
     assert "robot 0: no scenario on " in alone.stderr, alone.stderr
     hint = f"reached no other (it connects to {endpoint(port)}): is the world listening there?"
     assert hint in alone.stderr, alone.stderr
+
+
+def test_a_tick_file_in_a_folder_that_does_not_exist_is_refused_before_anything_starts(tmp_path):
+    """The world crashed with a traceback at its first tick, once the whole swarm had joined."""
+    tick_file = str(tmp_path / "nowhere" / "tick.json")
+    for command in ("world", "launch"):
+        argv = [command, *SMALL, "--out", str(tmp_path / command), "--tick-file", tick_file]
+        result = _nsb(*argv, *(["--run", "x"] if command == "world" else []))
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        assert f"--tick-file {tick_file}: its folder does not exist" in result.stderr
+    assert not (tmp_path / "world").exists() and not (tmp_path / "launch").exists()

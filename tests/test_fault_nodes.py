@@ -778,6 +778,32 @@ async def test_a_tick_that_outlasts_its_deadline_with_nothing_re_sent_does_not_t
     assert 0.0 < usual[blocked + 1] < 0.05, usual  # 0.8 u + 0.2 x 0.5 s >= 0.1 s had it been taught
 
 
+async def test_a_signal_after_the_last_tick_leaves_the_run_whole():
+    """The world stopping its swarm after the last tick (here held up by a token that stays) and signalled
+    meanwhile: every tick was played, so the run is whole ('horizon reached', which the launcher takes for
+    a finished run), not 'SIGINT'; and its rate is of the ticks, not of the wait after them."""
+    sc = scenario(horizon=1.0)
+    harness = Harness(sc)
+    lingering = MemoryTransport(harness.bus)
+    lingering.declare_token(KEYS.alive(0))  # a second token on robot 0's key: the stop waits it out
+    world = harness.world(WorldOptions(**{**WORLD.__dict__, "stop_timeout_s": 1.0}))
+
+    async def signal_after_the_last_tick() -> None:
+        while world.tick < sc.steps:
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(0.2)
+        world.request_stop("SIGINT")
+
+    signalled = asyncio.create_task(signal_after_the_last_tick())
+    try:
+        result = await harness.play(world)
+    finally:
+        lingering.close()
+        await signalled
+    assert result.run.steps == sc.steps and result.stop_reason == "horizon reached"
+    assert result.ticks_per_s > sc.steps / 0.2  # ten ticks on the bus take far less than the wait
+
+
 async def test_a_robot_whose_id_is_not_in_the_run_says_so_and_the_run_goes_on():
     harness = Harness(scenario(horizon=1.0))
     played = asyncio.create_task(harness.play())
@@ -1060,6 +1086,23 @@ def test_the_tick_file_is_replaced_whole_and_at_most_every_period(tmp_path):
     written = json.loads(path.read_text())
     assert (written["tick"], written["t"]) == (2, 0.2) and math.isfinite(written["wall"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tick.json"]
+
+
+def test_the_tick_file_ends_on_the_last_tick_and_never_shows_an_earlier_runs(tmp_path):
+    """The run's last ticks came within the period of the write before: ``flush`` (the world's, at its
+    end) writes the last one (the file stayed a few ticks short, and a tool waiting for it never acted);
+    a file an earlier run left is gone before this run's first tick."""
+    path = tmp_path / "tick.json"
+    path.write_text(json.dumps({"tick": 199, "t": 19.9, "wall": 0.0}))
+    clock = iter([0.0, 0.001, 0.002, 0.003])
+    tick_file = TickFile(path, min_period_s=0.02, clock=lambda: next(clock))
+    assert not path.exists()
+    tick_file(0, 0.0)
+    tick_file(1, 0.1)
+    tick_file(2, 0.2)  # the last: within 20 ms of the write of tick 0
+    assert json.loads(path.read_text())["tick"] == 0
+    tick_file.flush()
+    assert json.loads(path.read_text())["tick"] == 2
 
 
 def test_resume_recording_keeps_each_crashed_file_under_the_next_free_name(tmp_path):

@@ -8,6 +8,7 @@ import contextlib
 import json
 import os
 import signal
+import subprocess
 import time
 
 import msgpack
@@ -196,6 +197,31 @@ def test_a_signal_at_any_moment_of_the_start_up_stops_the_launch_and_leaves_noth
         assert not (out / "launch.tmp").exists(), outcomes
         if not (out / "run.mcap").exists():  # stopped before its first tick: nothing, not an empty directory
             assert not out.exists(), (outcomes, sorted(p.name for p in out.iterdir()))
+
+
+@pytest.mark.timeout(120)
+def test_a_launcher_started_with_sigint_ignored_keeps_ignoring_it(tmp_path):
+    """A shell runs a background job with SIGINT ignored (the README: send such a job SIGTERM): the
+    launcher leaves it so, at every moment; it ignored it early and then took it up as a stop."""
+    argv = launch_argv(tmp_path, "a", ["robots.count=4", "run.horizon=20"])
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        for _ in range(10):
+            time.sleep(0.1)
+            proc.send_signal(signal.SIGINT)
+        code, err = finish(proc, 60)
+    finally:
+        if proc.poll() is None:  # SIGINT would not stop it
+            proc.terminate()
+            proc.wait(30)
+    assert code == 0, err
+    assert world_json(tmp_path)["stop_reason"] == "horizon reached"
 
 
 @pytest.mark.timeout(120)

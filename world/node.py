@@ -342,6 +342,7 @@ class WorldNode:
             else:
                 await self._realtime()
         finally:
+            played = time.monotonic()  # the rate is of the ticks, not of the stop after them
             self._progress(final=True)
             try:
                 await self._stop_swarm("the run is over")
@@ -349,15 +350,17 @@ class WorldNode:
                 if self.tick > first:  # stopped before its first tick, a world has nothing to record
                     self._write_records()
         wall = time.monotonic() - joined
+        # A signal that came once every tick was played only cut the stop short: the run is whole.
+        reason = "horizon reached" if self.tick >= self.scenario.steps else self.stop_reason
         return WorldResult(
             run=self.builder.build(),
             membership=self.members.events,
             stats={name: s.as_dict() for name, s in self.stats.items()},
             robot_counters=self.robot_counters,
             wall_s=wall,
-            ticks_per_s=(self.tick - first) / wall if wall > 0 else float("nan"),
+            ticks_per_s=(self.tick - first) / (played - joined) if played > joined else float("nan"),
             join_s=joined - start,
-            stop_reason=self.stop_reason or "horizon reached",
+            stop_reason=reason or "horizon reached",
             tick_wall_s=[t - joined for t in self.tick_started],
             clock_origin_s=joined,
             faults=self.fault_log,
