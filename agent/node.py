@@ -397,7 +397,7 @@ class RobotNode:
         if scenario is None:
             return self.stop_reason  # stopped while waiting for the world: it had nothing to do yet
         self.scenario = scenario
-        self.n = self.scenario.n_robots
+        self.n, self.steps = self.scenario.n_robots, self.scenario.steps
         if self.i >= self.n:
             raise NotInThisRunError(f"id {self.i} is outside this run's robots 0..{self.n - 1}")
         self.table = NeighbourTable(self.n)
@@ -523,9 +523,9 @@ class RobotNode:
         if not on_the_clock(tick, t, self.scenario.dt):
             stats.refuse(CLOCK_CHECK, f"a message on {key} whose time is not its tick's")
             return False
-        if tick >= self.scenario.steps:
+        if tick >= self.steps:
             # No world plays it: kept, it would shadow every genuine state or pose of the run after it.
-            last = self.scenario.steps - 1
+            last = self.steps - 1
             stats.refuse(CLOCK_CHECK, f"a message on {key} for tick {tick}, beyond the run's last ({last})")
             return False
         if not plausible_xy(x, y):

@@ -419,9 +419,17 @@ def run_world_command(args: argparse.Namespace) -> int:
 
 
 def _tick_file_problem(path: str | None) -> str:
-    """Why ``--tick-file`` cannot be written ('' if it can, or is not given): its folder must exist."""
-    if path and not Path(path).resolve().parent.is_dir():
+    """Why ``--tick-file`` cannot be written ('' if it can, or is not given): its folder must exist and
+    be writable, and the path must not be a folder."""
+    if not path:
+        return ""
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
         return f"--tick-file {path}: its folder does not exist"
+    if Path(path).is_dir():
+        return f"--tick-file {path}: is a folder"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"--tick-file {path}: cannot write in its folder"
     return ""
 
 
@@ -586,9 +594,21 @@ class StopSignals:
     swallowed, and the run went on to its end and exited 0); the launcher acts on them where it polls.
     A context manager: the handlers before are put back on the way out."""
 
+    AGAIN_AFTER_S = 0.05
+    """A signal counts as a second one (kill at once) only this long after the first: ``timeout`` and
+    some service managers send one SIGTERM to the process and another to its group back to back."""
+
     def __init__(self) -> None:
         self.received: list[signal.Signals] = []
+        self._times: list[float] = []
         self._before: dict[signal.Signals, Any] = {}
+
+    def again(self) -> signal.Signals | None:
+        """The signal that came as a second one, if any (see ``AGAIN_AFTER_S``)."""
+        for sig, at in zip(self.received[1:], self._times[1:], strict=True):
+            if at - self._times[0] >= self.AGAIN_AFTER_S:
+                return sig
+        return None
 
     def __enter__(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -602,6 +622,7 @@ class StopSignals:
 
     def _note(self, signum: int, frame) -> None:
         self.received.append(signal.Signals(signum))
+        self._times.append(time.monotonic())
 
 
 @contextlib.contextmanager
@@ -660,14 +681,18 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
             _say(f"launcher: {stopped_by.name}, stopping the swarm (once more to kill it at once)")
             # Ctrl-C in a terminal reaches every process of the group, a signal sent to the launcher
             # alone only the launcher: pass it on, so that the world writes the run so far and stops the
-            # robots.
+            # robots (a paused world first goes on, to act on it).
             with contextlib.suppress(ProcessLookupError):
+                os.kill(world.pid, signal.SIGCONT)
                 os.kill(world.pid, stopped_by)
-        if len(signals.received) > 1:
-            return _kill_swarm(swarm, signals.received[1])
+        if again := signals.again():
+            return _kill_swarm(swarm, again)
         world.process.join(0.2)
     if stopped_by is None and signals.received:  # it came as the world ended (Ctrl-C reached both)
         stopped_by = signals.received[0]
+    reason = _stop_reason(out) if world.process.exitcode == 0 else None
+    if stopped_by is None and reason in ("SIGINT", "SIGTERM"):
+        stopped_by = signal.Signals[reason]  # the world was signalled, not the launcher (it ignored it)
     swarm.report_deaths()
     code = world.process.exitcode
     if router_lost:
@@ -676,8 +701,8 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
         _say("launcher: the world is gone: stopping the robots")
         swarm.stop()
     if not _robots_exit(swarm, signals):
-        return _kill_swarm(swarm, signals.received[1])
-    if stopped_by is not None and code == 0 and _finished(out):
+        return _kill_swarm(swarm, signals.again())
+    if stopped_by is not None and code == 0 and reason == "horizon reached":
         _say(f"launcher: the run had finished before the {stopped_by.name} came: it is complete")
         return 0
     if stopped_by is not None or router_lost:
@@ -706,7 +731,7 @@ def _robots_exit(swarm, signals: StopSignals) -> bool:
     robots = [c for c in swarm.children.values() if c.name.startswith("robot")]
     deadline = time.monotonic() + ROBOTS_EXIT_S
     while any(c.process.is_alive() for c in robots) and time.monotonic() < deadline:
-        if len(signals.received) > 1:
+        if signals.again():
             return False
         time.sleep(0.05)
     left = [c.name.removeprefix("robot ") for c in robots if c.process.is_alive()]
@@ -717,12 +742,12 @@ def _robots_exit(swarm, signals: StopSignals) -> bool:
     return True
 
 
-def _finished(out: Path) -> bool:
-    """Whether the world.json in ``out`` says the run reached its horizon."""
+def _stop_reason(out: Path) -> str | None:
+    """The ``stop_reason`` of the world.json in ``out`` (None if there is none to read)."""
     try:
-        return json.loads((out / "world.json").read_text()).get("stop_reason") == "horizon reached"
+        return json.loads((out / "world.json").read_text()).get("stop_reason")
     except (OSError, ValueError):
-        return False
+        return None
 
 
 def _say(text: str) -> None:

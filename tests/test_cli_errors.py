@@ -295,12 +295,15 @@ def test_an_agent_that_reaches_nobody_says_where_it_looked():
     assert hint in alone.stderr, alone.stderr
 
 
-def test_a_tick_file_in_a_folder_that_does_not_exist_is_refused_before_anything_starts(tmp_path):
-    """The world crashed with a traceback at its first tick, once the whole swarm had joined."""
-    tick_file = str(tmp_path / "nowhere" / "tick.json")
+@pytest.mark.parametrize("where", ["nowhere/tick.json", "."], ids=["no-folder", "a-folder"])
+def test_a_tick_file_that_cannot_be_written_is_refused_before_anything_starts(tmp_path, where):
+    """The world crashed with a traceback at its first tick, once the whole swarm had joined (a folder
+    that does not exist), or as it started (the path of a folder)."""
+    tick_file = str(tmp_path / where)
+    why = "its folder does not exist" if "/" in where else "is a folder"
     for command in ("world", "launch"):
         argv = [command, *SMALL, "--out", str(tmp_path / command), "--tick-file", tick_file]
         result = _nsb(*argv, *(["--run", "x"] if command == "world" else []))
         assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-        assert f"--tick-file {tick_file}: its folder does not exist" in result.stderr
+        assert f"--tick-file {tick_file}: {why}" in result.stderr
     assert not (tmp_path / "world").exists() and not (tmp_path / "launch").exists()

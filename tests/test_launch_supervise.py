@@ -5,22 +5,28 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
-import sys
 
 import pytest
 
+from nsb_swarm.deploy import cmd_swarm
 from nsb_swarm.deploy.cmd_swarm import StopSignals, _supervise
+
+
+@pytest.fixture(autouse=True)
+def signals_sent(monkeypatch) -> list[tuple[int, int]]:
+    """The signals the launcher sends, recorded instead (the stand-ins have no process to receive them)."""
+    sent: list[tuple[int, int]] = []
+    monkeypatch.setattr(cmd_swarm.os, "kill", lambda pid, sig: sent.append((pid, sig)))
+    return sent
 
 
 class _Process:
     """A world process that stays alive for ``polls`` joins, then ends with ``exitcode``."""
 
+    pid = 4_000_000  # no process has it: the launcher's signals to it are recorded, not sent
+
     def __init__(self, polls: int, exitcode: int) -> None:
         self.polls, self.final, self.joins = polls, exitcode, 0
-        gone = subprocess.Popen([sys.executable, "-c", ""])
-        gone.wait()
-        self.pid = gone.pid  # reaped: signalling it finds nobody, as for a world that just ended
 
     def is_alive(self) -> bool:
         return self.joins < self.polls
@@ -48,9 +54,12 @@ class _Swarm:
         raise AssertionError("nothing to stop")
 
 
-def _signalled(*signums: signal.Signals) -> StopSignals:
+def _signalled(*signums: signal.Signals, apart_s: float = 1.0) -> StopSignals:
+    """Stop signals as if ``signums`` had come ``apart_s`` seconds apart."""
     signals = StopSignals()
-    signals.received.extend(signums)
+    for k, signum in enumerate(signums):
+        signals._note(signum, None)
+        signals._times[-1] = k * apart_s
     return signals
 
 
@@ -89,3 +98,21 @@ def test_a_signal_that_came_as_the_world_ended_counts_as_the_stop(tmp_path):
     looks: the launch was stopped by the signal (128 + S), not lost with its world (the world's 1)."""
     world = _World(_Process(polls=0, exitcode=1))
     assert _supervise(_Swarm(), world, _signalled(signal.SIGINT), tmp_path) == 130
+
+
+def test_a_world_signalled_directly_is_a_stopped_run_even_if_the_launcher_heard_nothing(tmp_path):
+    """A launcher that ignores SIGINT (a script's background job) while a Ctrl-C reaches its world: the
+    world wrote the run so far and exited 0, and the launcher said 0, as for a finished run."""
+    (tmp_path / "world.json").write_text(json.dumps({"stop_reason": "SIGINT"}))
+    world = _World(_Process(polls=3, exitcode=0))
+    assert _supervise(_Swarm(), world, StopSignals(), tmp_path) == 130
+
+
+def test_two_copies_of_one_signal_back_to_back_are_one_stop_not_a_kill(tmp_path, signals_sent):
+    """``timeout`` sends SIGTERM to the launcher and then to its group at once: that is one stop; the
+    world (paused, say) is sent SIGCONT and the signal, and is waited for."""
+    (tmp_path / "world.json").write_text(json.dumps({"stop_reason": "SIGTERM"}))
+    world = _World(_Process(polls=5, exitcode=0))
+    signals = _signalled(signal.SIGTERM, signal.SIGTERM, apart_s=0.001)
+    assert _supervise(_Swarm(), world, signals, tmp_path) == 143
+    assert signals_sent == [(world.pid, signal.SIGCONT), (world.pid, signal.SIGTERM)]
