@@ -691,7 +691,7 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
     if stopped_by is None and signals.received:  # it came as the world ended (Ctrl-C reached both)
         stopped_by = signals.received[0]
     reason = _stop_reason(out) if world.process.exitcode == 0 else None
-    if stopped_by is None and reason in ("SIGINT", "SIGTERM"):
+    if stopped_by is None and not router_lost and reason in ("SIGINT", "SIGTERM"):
         stopped_by = signal.Signals[reason]  # the world was signalled, not the launcher (it ignored it)
     swarm.report_deaths()
     code = world.process.exitcode

@@ -116,3 +116,19 @@ def test_two_copies_of_one_signal_back_to_back_are_one_stop_not_a_kill(tmp_path,
     signals = _signalled(signal.SIGTERM, signal.SIGTERM, apart_s=0.001)
     assert _supervise(_Swarm(), world, signals, tmp_path) == 143
     assert signals_sent == [(world.pid, signal.SIGCONT), (world.pid, signal.SIGTERM)]
+
+
+def test_a_world_the_launcher_itself_stopped_for_its_lost_router_gives_1(tmp_path):
+    """The router died and the launcher sent the world SIGTERM: world.json says SIGTERM, and the exit is
+    the router's 1, not a signal's 143."""
+
+    class Swarm(_Swarm):
+        def report_deaths(self) -> list:
+            return [type("Child", (), {"name": "router"})()]
+
+        def stop(self, grace_s: float = 5.0) -> None:
+            pass
+
+    (tmp_path / "world.json").write_text(json.dumps({"stop_reason": "SIGTERM"}))
+    world = _World(_Process(polls=3, exitcode=0))
+    assert _supervise(Swarm(), world, StopSignals(), tmp_path) == 1
