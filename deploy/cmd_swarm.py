@@ -18,10 +18,11 @@ from nsb_swarm.deploy.launch import (
     BIG_SWARM_TIMING,
     DEFAULT_TIMING,
     PEER_MESH_MAX,
+    STOP_SIGNALS,
     TOPOLOGY_CHOICES,
     pose_deadline_for,
 )
-from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS
+from nsb_swarm.deploy.processes import DEFAULT_EVENT_LOOP, EVENT_LOOPS, SIGNALS, WORLD_FILE
 from nsb_swarm.deploy.scenario_args import add_scenario_arguments, scenario_argv, scenario_from_args
 from nsb_swarm.protocol.config import counting_from, positive_float
 from nsb_swarm.world.progress import after_status
@@ -611,7 +612,7 @@ class StopSignals:
         return None
 
     def __enter__(self) -> StopSignals:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in sorted(STOP_SIGNALS):
             if signal.getsignal(sig) is not signal.SIG_IGN:  # ignored (a shell's background job): it stays so
                 self._before[sig] = signal.signal(sig, self._note)
         return self
@@ -634,7 +635,7 @@ def launch_manifest(out: Path):
     this launch.json beside it."""
     from nsb_swarm.deploy.processes import missing_folders, remove_if_empty
 
-    manifest, written = out / "launch.json", (out / "world.json", out / "run.mcap")
+    manifest, written = out / "launch.json", (out / WORLD_FILE, out / "run.mcap")
     earlier = manifest.read_bytes() if manifest.is_file() else None
     earlier_run = [_file_stamp(path) for path in written]
     made = missing_folders(out)
@@ -691,7 +692,7 @@ def _supervise(swarm, world, signals: StopSignals, out: Path) -> int:
     if stopped_by is None and signals.received:  # it came as the world ended (Ctrl-C reached both)
         stopped_by = signals.received[0]
     reason = _stop_reason(out) if world.process.exitcode == 0 else None
-    if stopped_by is None and not router_lost and reason in ("SIGINT", "SIGTERM"):
+    if stopped_by is None and not router_lost and reason in SIGNALS:
         stopped_by = signal.Signals[reason]  # the world was signalled, not the launcher (it ignored it)
     swarm.report_deaths()
     code = world.process.exitcode
@@ -745,7 +746,7 @@ def _robots_exit(swarm, signals: StopSignals) -> bool:
 def _stop_reason(out: Path) -> str | None:
     """The ``stop_reason`` of the world.json in ``out`` (None if there is none to read)."""
     try:
-        return json.loads((out / "world.json").read_text()).get("stop_reason")
+        return json.loads((out / WORLD_FILE).read_text()).get("stop_reason")
     except (OSError, ValueError):
         return None
 
